@@ -1,0 +1,32 @@
+# Quick start: `make demo` and `make test`; each sets up its own virtual environment.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test bench lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	mkdir -p demo-out
+	$(BIN)/toothscan plan examples/hypoid-6x37.toml --member gear --flank convex \
+		--kind contact-lines --lines 17 --points 31 --probe-radius 1.0 \
+		-o demo-out/plan.json --plot demo-out/plan.png
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_geometry.py
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) demo-out build *.egg-info

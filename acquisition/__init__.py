@@ -1,0 +1,1 @@
+"""toothscan acquisition package."""

@@ -1,0 +1,1 @@
+"""Subcommands of the toothscan command line, one module per command family."""

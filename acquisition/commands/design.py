@@ -1,0 +1,57 @@
+"""``toothscan design``: derive first-order machine settings, check a design file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from geometry.derive import derive_design
+from geometry.design import load_design, parse_design, read_toml, to_toml
+from geometry.flank import nominal_flank
+
+
+@click.group()
+def design() -> None:
+    """Design files: derive machine settings from blank data, check a design."""
+
+
+@design.command("derive")
+@click.argument("blank", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Where to write the complete design file (TOML).")
+def derive(blank: Path, output: Path) -> None:
+    """Complete BLANK.toml with first-order settings for every member with a [member.cutter]."""
+    raw = derive_design(read_toml(blank), str(blank))
+    notes = [line[1:].strip() for line in _leading_comments(blank)]
+    header = "\n".join([
+        f"Design derived by `toothscan design derive {blank.name}`: first-order basic",
+        "machine settings (SPEC 1.3) for the members with a [member.cutter] table.",
+        "Units: mm and degrees, as the key names say.",
+        *([""] + [f"From {blank.name}:"] + notes if notes else []),
+    ])
+    output.write_text(to_toml(raw, header))
+    click.echo(f"wrote {output}")
+
+
+def _leading_comments(path: Path) -> list[str]:
+    lines = []
+    for line in path.read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line)
+    return lines
+
+
+@design.command("check")
+@click.argument("path", type=click.Path(path_type=Path))
+def check(path: Path) -> None:
+    """Validate a design file and build every flank that has settings."""
+    d = load_design(path)
+    for member in ("gear", "pinion"):
+        for side in ("concave", "convex"):
+            if getattr(d.member(member), side) is None:
+                continue
+            fl = nominal_flank(d, member, side)
+            click.echo(f"{member}.{side}: ok ({fl.machine.blank.method}, {fl.teeth} teeth)")
+    parse_design(read_toml(path), str(path))

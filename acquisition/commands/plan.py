@@ -1,0 +1,73 @@
+"""``toothscan plan``: a scan plan from the nominal flank of a design."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+from geometry.design import load_design
+from geometry.errors import BadInput
+from geometry.planning import contact_line_plan, grid_plan
+
+
+def _teeth(text: str) -> list[int]:
+    try:
+        out: list[int] = []
+        for part in text.split(","):
+            if "-" in part:
+                lo, hi = part.split("-")
+                out.extend(range(int(lo), int(hi) + 1))
+            else:
+                out.append(int(part))
+        return out
+    except ValueError:
+        raise BadInput(
+            f"--teeth {text!r}: expected tooth numbers like 0 or 0,5,10 or 0-3") from None
+
+
+@click.command()
+@click.argument("design_path", metavar="DESIGN", type=click.Path(path_type=Path))
+@click.option("--member", type=click.Choice(["gear", "pinion"]), default="gear", show_default=True)
+@click.option("--flank", type=click.Choice(["convex", "concave", "both"]), default="convex",
+              show_default=True)
+@click.option("--kind", type=click.Choice(["contact-lines", "grid"]), default="contact-lines",
+              show_default=True)
+@click.option("--lines", "n_lines", type=int, default=17, show_default=True,
+              help="Measure lines (contact-line plans).")
+@click.option("--points", "n_points", type=int, default=31, show_default=True,
+              help="Points per measure line, root to tip (contact-line plans).")
+@click.option("--rows", type=int, default=5, show_default=True, help="Profile rows (grid).")
+@click.option("--cols", type=int, default=9, show_default=True, help="Face columns (grid).")
+@click.option("--probe-radius", type=float, default=1.0, show_default=True, help="Ball radius, mm.")
+@click.option("--teeth", default="0", show_default=True, help="Teeth to scan: 0 or 0,9,18 or 0-3.")
+@click.option("--face-margin", type=float, default=0.1, show_default=True,
+              help="Inset from toe and heel, fraction of the half face width.")
+@click.option("--profile-margin", type=float, default=0.1, show_default=True,
+              help="Inset from root and tip, fraction of the half tooth height.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Plan JSON to write.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Plan picture (PNG).")
+def plan(design_path: Path, member: str, flank: str, kind: str, n_lines: int, n_points: int,
+         rows: int, cols: int, probe_radius: float, teeth: str, face_margin: float,
+         profile_margin: float, output: Path, plot: Path | None) -> None:
+    """Plan a scan of DESIGN's flank along contact lines (the papers' way) or on a grid."""
+    design = load_design(design_path)
+    start = time.perf_counter()
+    if kind == "contact-lines":
+        scan = contact_line_plan(design, flank, n_lines, n_points, probe_radius, _teeth(teeth),
+                                 face_margin, profile_margin, member=member)
+    else:
+        scan = grid_plan(design, member, flank, rows, cols, probe_radius, _teeth(teeth),
+                         face_margin, profile_margin)
+    elapsed = time.perf_counter() - start
+    scan.save(output)
+    click.echo(f"plan: {scan.kind}, {scan.member} {scan.flank}, {len(scan.lines)} lines, "
+               f"{scan.n_targets} targets, probe radius {probe_radius:g} mm "
+               f"({elapsed * 1000:.0f} ms) -> {output}")
+    if plot is not None:
+        from acquisition.plan_plot import plot_plan
+
+        plot_plan(scan, design, plot)
+        click.echo(f"picture: {plot}")

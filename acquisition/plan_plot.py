@@ -1,0 +1,65 @@
+"""The plan picture: blank outline in the axial plane, the contact lines and the targets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from geometry.blank import AxialMap, axial_coordinates  # noqa: E402
+from geometry.design import Design  # noqa: E402
+from geometry.flank import nominal_flank  # noqa: E402
+from geometry.plan import ScanPlan  # noqa: E402
+from geometry.planning import ContactAngleField  # noqa: E402
+
+
+def plot_plan(plan: ScanPlan, design: Design, path: str | Path) -> None:
+    """Write a PNG: axial plane (R, L) on the left, the flank in (face, profile) on the right."""
+    blank = design.member(plan.member).blank
+    amap = AxialMap(blank)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5.2), constrained_layout=True)
+    ell, rad = amap.outline()
+    ax.plot(rad, ell, color="0.3", lw=1.2, label="working flank (root, heel, tip, toe)")
+    first_tooth = [line for line in plan.lines if line.tooth == plan.teeth[0]]
+    sides = sorted({line.flank for line in first_tooth})
+    colours = {"convex": "tab:blue", "concave": "tab:red"}
+    for side in sides:
+        lines = [line for line in first_tooth if line.flank == side]
+        for k, line in enumerate(lines):
+            l_ax, r_ax = axial_coordinates(line.points)
+            ax.plot(r_ax, l_ax, "-", color=colours.get(side, "k"), lw=0.8,
+                    label=f"{side} measure lines" if k == 0 else None)
+            ax.plot(r_ax, l_ax, ".", color=colours.get(side, "k"), ms=2.5)
+            bx.plot(line.face, line.profile, "-", color=colours.get(side, "k"), lw=0.8)
+            bx.plot(line.face, line.profile, ".", color=colours.get(side, "k"), ms=3)
+    if plan.kind == "contact-lines" and plan.member == "gear":
+        side = sides[0]
+        field = ContactAngleField(nominal_flank(design, "gear", side), design)
+        g = np.linspace(-1, 1, 41)
+        ff, pp = np.meshgrid(g, g, indexing="ij")
+        psi = field(ff, pp)
+        step = field.flank.pitch / 16
+        levels = field.reference + step * np.arange(np.floor((psi.min() - field.reference) / step),
+                                                    np.ceil((psi.max() - field.reference) / step))
+        bx.contour(ff, pp, psi, levels=levels, colors="0.75", linewidths=0.5)
+    bx.add_patch(plt.Rectangle((-1, -1), 2, 2, fill=False, color="0.3", lw=1.2))
+    ax.set_xlabel("R, distance from the axis (mm)")
+    ax.set_ylabel("L, along the axis (mm)")
+    ax.set_title(f"{design.name}: {plan.member} axial plane")
+    ax.axis("equal")
+    ax.legend(loc="best", fontsize=8)
+    bx.set_xlabel("face (toe -1, heel +1)")
+    bx.set_ylabel("profile (root -1, tip +1)")
+    n_targets = plan.n_targets
+    bx.set_title(f"{plan.kind}: {len(plan.lines)} lines, {n_targets} targets "
+                 f"(grey: contact lines every 1/16 pitch)" if plan.kind == "contact-lines"
+                 else f"{plan.kind}: {len(plan.lines)} lines, {n_targets} targets")
+    bx.set_xlim(-1.1, 1.1)
+    bx.set_ylim(-1.1, 1.1)
+    bx.set_aspect("equal")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,259 @@
+"""Scan plans from the nominal flank: contact-line plans (the papers' way) and grid plans.
+
+Contact lines are level sets of the contact angle psi over (face, profile), spaced 1/16 of
+the angular pitch; the measure lines are picked evenly from them (or, when more lines are
+asked for than there are contact lines, spread evenly in psi). Each measure line carries
+points root to tip at equal arc length (3D) inside the margins; every point lies exactly on
+its level set. Lines are ordered toe to heel.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from geometry.design import Design
+from geometry.errors import BadInput
+from geometry.flank import NominalFlank, nominal_flank
+from geometry.kinematics import contact_angle, gear_pair
+from geometry.machine import rot_z
+from geometry.plan import ScanLine, ScanPlan
+
+LINE_SPACING = 1.0 / 16.0  # of the angular pitch
+_DENSE = 241
+
+
+def _sides(flank: str) -> list[str]:
+    if flank == "both":
+        return ["concave", "convex"]
+    if flank not in ("concave", "convex"):
+        raise BadInput(f"flank {flank!r}: expected 'concave', 'convex' or 'both'")
+    return [flank]
+
+
+def _check_counts(**counts: int) -> None:
+    for name, value in counts.items():
+        if value < 2:
+            raise BadInput(f"--{name} = {value}: expected at least 2")
+
+
+def _margins(face_margin: float, profile_margin: float) -> tuple[float, float]:
+    for name, value in (("face-margin", face_margin), ("profile-margin", profile_margin)):
+        if not 0.0 <= value < 0.9:
+            raise BadInput(f"--{name} = {value}: expected a fraction in [0, 0.9)")
+    return 1.0 - face_margin, 1.0 - profile_margin
+
+
+class ContactAngleField:
+    """psi(face, profile) of one gear flank, unwrapped around its value at the centre."""
+
+    def __init__(self, flank: NominalFlank, design: Design) -> None:
+        self.flank = flank
+        self.pair = gear_pair(design)
+        self.reference = 0.0
+        self.reference = float(self(np.array([0.0]), np.array([0.0]))[0])
+
+    def __call__(self, face: np.ndarray, profile: np.ndarray) -> np.ndarray:
+        p, n = self.flank.evaluate(face, profile)
+        return contact_angle(p, n, self.pair, reference=self.reference)
+
+
+def _solve_coordinate(psi: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                      level: np.ndarray | float, free: np.ndarray, guess: np.ndarray,
+                      by_profile: bool, iterations: int = 12) -> np.ndarray:
+    """The solved coordinate at which psi = level, the free one held fixed (vectorized Newton)."""
+    x = guess.copy()
+    h = 1e-6
+
+    def value(solved: np.ndarray) -> np.ndarray:
+        return psi(solved, free) if by_profile else psi(free, solved)
+
+    for _ in range(iterations):
+        f0 = value(x) - level
+        slope = (value(x + h) - level - f0) / h
+        step = f0 / slope
+        x = np.clip(x - step, -1.4, 1.4)
+        if np.nanmax(np.abs(step)) < 1e-13:
+            break
+    return x
+
+
+def contact_lines(field: ContactAngleField, n_lines: int, n_points: int, face_limit: float,
+                  profile_limit: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Measure lines as (psi, face, profile), points root to tip, lines toe to heel.
+
+    All lines are solved together: one vectorized Newton per stage over every line's samples.
+    """
+    grid = np.linspace(-1.0, 1.0, 21)
+    gf, gp = np.meshgrid(grid * face_limit, grid * profile_limit, indexing="ij")
+    psi_grid = field(gf, gp)
+    if not np.all(np.isfinite(psi_grid)):
+        raise BadInput("the flank has points that never come into contact with the pinion")
+    d_face = float(np.mean(np.gradient(psi_grid, gf[:, 0], axis=0)))
+    d_prof = float(np.mean(np.gradient(psi_grid, gp[0], axis=1)))
+    by_profile = abs(d_face) * face_limit >= abs(d_prof) * profile_limit
+    levels = _levels(field, psi_grid, n_lines)
+    free_limit, solved_limit = (profile_limit, face_limit) if by_profile else (
+        face_limit, profile_limit)
+    slope, cross = (d_face, d_prof) if by_profile else (d_prof, d_face)
+    free = np.linspace(-free_limit, free_limit, _DENSE)
+    lv = np.repeat(levels, _DENSE)
+    fr = np.tile(free, len(levels))
+    guess = np.clip((lv - field.reference - cross * fr) / slope, -1.2, 1.2)
+    solved = _solve_coordinate(field, lv, fr, guess, by_profile).reshape(len(levels), _DENSE)
+    # Exact ends where a line leaves through the solved coordinate's boundary.
+    runs, ends = [], []
+    for k in range(len(levels)):
+        run = _longest_run(np.abs(solved[k]) <= solved_limit)
+        if run is None or run[1] - run[0] < 2:
+            continue
+        runs.append((k, run))
+        for idx, out_idx in ((run[0], run[0] - 1), (run[1] - 1, run[1])):
+            if 0 <= out_idx < _DENSE:
+                bound = np.sign(solved[k, out_idx]) * solved_limit
+                t = (bound - solved[k, idx]) / (solved[k, out_idx] - solved[k, idx])
+                ends.append((k, idx, bound, free[idx] + t * (free[out_idx] - free[idx])))
+    end_free = {}
+    if ends:
+        arr = np.array([(e[2], e[3], levels[e[0]]) for e in ends])
+        exact = _solve_coordinate(field, arr[:, 2], arr[:, 0], arr[:, 1], not by_profile)
+        end_free = {(e[0], e[1]): (e[2], x) for e, x in zip(ends, exact, strict=True)}
+    polylines = []
+    for k, (i0, i1) in runs:
+        fr_k, so_k = free[i0:i1], solved[k, i0:i1]
+        if (k, i0) in end_free:
+            b, x = end_free[(k, i0)]
+            fr_k, so_k = np.r_[x, fr_k], np.r_[b, so_k]
+        if (k, i1 - 1) in end_free:
+            b, x = end_free[(k, i1 - 1)]
+            fr_k, so_k = np.r_[fr_k, x], np.r_[so_k, b]
+        polylines.append((k, so_k, fr_k) if by_profile else (k, fr_k, so_k))
+    if len(polylines) < min(n_lines, 2):
+        raise BadInput("too few contact lines cross the flank inside the margins")
+    lines = _equal_arc(field, levels, polylines, n_points, by_profile)
+    lines.sort(key=lambda line: float(np.mean(line[1])))
+    return lines
+
+
+def _levels(field: ContactAngleField, psi_grid: np.ndarray, n_lines: int) -> np.ndarray:
+    """Contact lines 1/16 pitch apart through the centre; n of them, picked evenly."""
+    lo, hi = float(psi_grid.min()), float(psi_grid.max())
+    step = LINE_SPACING * field.flank.pitch
+    ks = np.arange(np.ceil((lo - field.reference) / step),
+                   np.floor((hi - field.reference) / step) + 1)
+    levels = field.reference + ks * step
+    # Keep clear of the corners, where contact lines are too short to measure.
+    margin = 0.06 * (hi - lo)
+    levels = levels[(levels > lo + margin) & (levels < hi - margin)]
+    if n_lines <= len(levels):
+        return levels[np.unique(np.round(np.linspace(0, len(levels) - 1, n_lines)).astype(int))]
+    return np.linspace(lo + margin, hi - margin, n_lines)
+
+
+def _longest_run(mask: np.ndarray) -> tuple[int, int] | None:
+    """[start, stop) of the longest run of True, or None."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
+    if edges.size == 0:
+        return None
+    starts, stops = edges[::2], edges[1::2]
+    i = int(np.argmax(stops - starts))
+    return int(starts[i]), int(stops[i])
+
+
+def _equal_arc(field: ContactAngleField, levels: np.ndarray,
+               polylines: list[tuple[int, np.ndarray, np.ndarray]], n: int, by_profile: bool
+               ) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """n points per line at equal 3D arc length, re-solved exactly onto each level set."""
+    sizes = [len(f) for _, f, _ in polylines]
+    pts, _ = field.flank.evaluate(np.concatenate([f for _, f, _ in polylines]),
+                                  np.concatenate([p for _, _, p in polylines]))
+    faces, profs, lvls = [], [], []
+    s = np.linspace(0.0, 1.0, n)
+    for (k, face, prof), chunk in zip(polylines, np.split(pts, np.cumsum(sizes)[:-1]),
+                                      strict=True):
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(chunk, axis=0), axis=1))]
+        faces.append(np.interp(s * arc[-1], arc, face))
+        profs.append(np.interp(s * arc[-1], arc, prof))
+        lvls.append(np.full(n, levels[k]))
+    f_all, p_all, l_all = np.concatenate(faces), np.concatenate(profs), np.concatenate(lvls)
+    inner = np.tile(np.r_[False, np.ones(n - 2, bool), False], len(polylines))
+    if by_profile:
+        f_all[inner] = _solve_coordinate(field, l_all[inner], p_all[inner], f_all[inner], True)
+    else:
+        p_all[inner] = _solve_coordinate(field, l_all[inner], f_all[inner], p_all[inner], False)
+    out = []
+    for (k, _, _), face, prof in zip(polylines, np.split(f_all, len(polylines)),
+                                     np.split(p_all, len(polylines)), strict=True):
+        if prof[0] > prof[-1]:
+            face, prof = face[::-1], prof[::-1]
+        out.append((float(levels[k]), face, prof))
+    return out
+
+
+def _make_line(flank: NominalFlank, line_id: int, face: np.ndarray, prof: np.ndarray,
+               radius: float, tooth: int, side: str, psi: float | None) -> ScanLine:
+    pts, nrm = flank.evaluate(face, prof)
+    if tooth:
+        turn = rot_z(tooth * flank.pitch)
+        pts, nrm = pts @ turn.T, nrm @ turn.T
+    return ScanLine(id=line_id, points=pts, normals=nrm, probe_centres=pts + radius * nrm,
+                    face=face, profile=prof, psi=psi, tooth=tooth, flank=side)
+
+
+def _teeth(teeth: Sequence[int], n: int) -> list[int]:
+    out = sorted(set(int(t) for t in teeth))
+    if not out or out[0] < 0 or out[-1] >= n:
+        raise BadInput(f"teeth {list(teeth)}: expected tooth numbers in 0..{n - 1}")
+    return out
+
+
+def _check_radius(radius: float) -> None:
+    if not np.isfinite(radius) or radius <= 0:
+        raise BadInput(f"--probe-radius = {radius}: expected a number > 0 (mm)")
+
+
+def contact_line_plan(design: Design, flank: str = "convex", lines: int = 17, points: int = 31,
+                      probe_radius: float = 1.0, teeth: Sequence[int] = (0,),
+                      face_margin: float = 0.1, profile_margin: float = 0.1,
+                      member: str = "gear") -> ScanPlan:
+    """The papers' plan: measure lines along contact lines, points root to tip."""
+    if member != "gear":
+        raise BadInput(f"member {member!r}: contact-line plans are defined on the gear "
+                       "(use --kind grid for the pinion)")
+    _check_counts(lines=lines, points=points)
+    _check_radius(probe_radius)
+    fl_lim, pr_lim = _margins(face_margin, profile_margin)
+    pair = gear_pair(design)
+    tooth_list = _teeth(teeth, design.gear.blank.teeth)
+    out: list[ScanLine] = []
+    for side in _sides(flank):
+        fl = nominal_flank(design, "gear", side)
+        traced = contact_lines(ContactAngleField(fl, design), lines, points, fl_lim, pr_lim)
+        for tooth in tooth_list:
+            for psi, face, prof in traced:
+                out.append(_make_line(fl, len(out), face, prof, probe_radius, tooth, side, psi))
+    return ScanPlan(member="gear", flank=flank, probe_radius=probe_radius, gear_pair=pair,
+                    lines=out, kind="contact-lines", design_hash=design.hash, teeth=tooth_list)
+
+
+def grid_plan(design: Design, member: str = "gear", flank: str = "convex", rows: int = 5,
+              cols: int = 9, probe_radius: float = 1.0, teeth: Sequence[int] = (0,),
+              face_margin: float = 0.1, profile_margin: float = 0.1) -> ScanPlan:
+    """A profile x lengthwise grid: one line per column (toe to heel), rows root to tip."""
+    _check_counts(rows=rows, cols=cols)
+    _check_radius(probe_radius)
+    fl_lim, pr_lim = _margins(face_margin, profile_margin)
+    tooth_list = _teeth(teeth, design.member(member).blank.teeth)
+    face_cols = np.linspace(-fl_lim, fl_lim, cols)
+    prof_rows = np.linspace(-pr_lim, pr_lim, rows)
+    out: list[ScanLine] = []
+    for side in _sides(flank):
+        fl = nominal_flank(design, member, side)
+        for tooth in tooth_list:
+            for f in face_cols:
+                out.append(_make_line(fl, len(out), np.full(rows, f), prof_rows.copy(),
+                                      probe_radius, tooth, side, None))
+    return ScanPlan(member=member, flank=flank, probe_radius=probe_radius,
+                    gear_pair=gear_pair(design), lines=out, kind="grid", design_hash=design.hash,
+                    teeth=tooth_list)

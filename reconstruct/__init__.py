@@ -1,0 +1,1 @@
+"""toothscan reconstruct package."""

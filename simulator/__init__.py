@@ -1,0 +1,1 @@
+"""toothscan simulator package."""
