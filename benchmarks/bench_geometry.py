@@ -30,7 +30,8 @@ def main() -> None:
         method = design.gear.blank.method
         for n, goal in ((10_000, ""), (1_000_000, "< 5 s")):
             f, p = rng.uniform(-1, 1, n), rng.uniform(-1, 1, n)
-            t = best_of(lambda f=f, p=p: flank.evaluate(f, p), repeat=3 if n < 10**6 else 1)
+            t = best_of(lambda f=f, p=p, fl=flank: fl.evaluate(f, p),
+                        repeat=3 if n < 10**6 else 1)
             rows.append([name, f"flank evaluation ({method})", f"{n:,} points", f"{t:.3f} s",
                          f"{n / t:,.0f} points/s", goal])
         t = best_of(lambda d=design: nominal_flank(d, "gear", "convex"))
