@@ -279,8 +279,42 @@ def _parse_settings(r: _Reader, data: dict[str, Any], prefix: str, method: str) 
     return Settings(**values)
 
 
+_KNOWN = {
+    "": {"design", "pair", "gear", "pinion"},
+    "design": {"name", "description"},
+    "pair": {"shaft_angle_deg", "offset_mm"},
+    "member": {k for k, *_ in _BLANK_KEYS} | {"teeth", "hand", "method", "outer_pitch_diameter_mm",
+                                              "module_mm", "concave", "convex", "cutter"},
+    "side": {k for k, *_ in _SETTINGS_KEYS} | set(_ROLL_KEYS),
+    "cutter": {"mean_radius_mm", "point_width_mm", "concave_blade_angle_deg",
+               "convex_blade_angle_deg"},
+}
+
+
+def _check_keys(data: dict[str, Any], source: str) -> None:
+    """Refuse unknown keys: a misspelt key must not silently fall back to a default."""
+    def check(table: Any, kind: str, where: str) -> None:
+        if not isinstance(table, dict):
+            return
+        for key in table:
+            if key not in _KNOWN[kind]:
+                raise BadInput(f"{source}: {where}{key}: unknown key (expected one of "
+                               f"{', '.join(sorted(_KNOWN[kind]))})")
+    check(data, "", "")
+    check(data.get("design"), "design", "design.")
+    check(data.get("pair"), "pair", "pair.")
+    for member in MEMBERS:
+        table = data.get(member)
+        check(table, "member", f"{member}.")
+        if isinstance(table, dict):
+            for side in SIDES:
+                check(table.get(side), "side", f"{member}.{side}.")
+            check(table.get("cutter"), "cutter", f"{member}.cutter.")
+
+
 def parse_design(data: dict[str, Any], source: str = "design") -> Design:
     """Validate raw design data (as read from TOML) into a :class:`Design`."""
+    _check_keys(data, source)
     r = _Reader(source)
     pair = r.table(data, "pair")
     shaft = math.radians(r.number(pair, "shaft_angle_deg", "pair.", (0.0, 180.0)))

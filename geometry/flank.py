@@ -220,6 +220,10 @@ class NominalFlank:
         pp = d[0] * ab[:, 0, 1, None] + d[1] * ab[:, 1, 1, None]
         return pf, pp
 
+    def at_axial(self, ell: np.ndarray, rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flank points and normals at axial-plane locations (L, R), mm."""
+        return self.evaluate(*self.axial_map.from_axial(ell, rad))
+
     def axial(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(L, R) of member-frame points, mm."""
         return axial_coordinates(points)

@@ -77,6 +77,8 @@ def test_shipped_examples_match_their_blank_files() -> None:
          "missing key pinion.concave.ratio_of_roll_cradle_per_work"),
         (lambda r: r["gear"].__setitem__("outer_pitch_diameter_mm", 200.0),
          "gear.outer_pitch_diameter_mm = 200.0"),
+        (lambda r: r["gear"]["convex"].__setitem__("radial_seting_mm", 1.0),
+         "gear.convex.radial_seting_mm: unknown key"),
     ],
 )
 def test_validation_names_key_value_and_expectation(edit, message: str) -> None:

@@ -189,3 +189,5 @@ def test_flank_point_at_an_axial_plane_location(hypoid: Design) -> None:
     got_l, got_r = axial_coordinates(pts)
     assert np.allclose(got_l, ell, atol=1e-9) and np.allclose(got_r, rad, atol=1e-9)
     assert np.allclose(fl.axial_map.from_axial(ell, rad), GRID, atol=1e-12)
+    at, _ = fl.at_axial(ell, rad)
+    assert np.allclose(at, pts, atol=1e-9)
