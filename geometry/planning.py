@@ -16,7 +16,7 @@ import numpy as np
 from geometry.design import Design
 from geometry.errors import BadInput
 from geometry.flank import NominalFlank, nominal_flank
-from geometry.kinematics import contact_angle, gear_pair
+from geometry.kinematics import contact_angle, contact_ratio, gear_pair
 from geometry.machine import rot_z
 from geometry.plan import ScanLine, ScanPlan
 
@@ -149,6 +149,15 @@ def _levels(field: ContactAngleField, psi_grid: np.ndarray, n_lines: int) -> np.
     if n_lines <= len(levels):
         return levels[np.unique(np.round(np.linspace(0, len(levels) - 1, n_lines)).astype(int))]
     return np.linspace(lo + margin, hi - margin, n_lines)
+
+
+def zone_summary(design: Design, side: str, samples: int = 41) -> tuple[float, int]:
+    """Contact ratio of a gear flank and the number of 1/16-pitch contact lines on it."""
+    field = ContactAngleField(nominal_flank(design, "gear", side), design)
+    g = np.linspace(-1.0, 1.0, samples)
+    psi = field(*np.meshgrid(g, g, indexing="ij"))
+    ratio = contact_ratio(psi, design.gear.blank.teeth)
+    return ratio, int(np.floor(ratio / LINE_SPACING)) + 1
 
 
 def _longest_run(mask: np.ndarray) -> tuple[int, int] | None:

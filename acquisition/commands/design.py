@@ -9,6 +9,7 @@ import click
 from geometry.derive import derive_design
 from geometry.design import load_design, parse_design, read_toml, to_toml
 from geometry.flank import nominal_flank
+from geometry.planning import zone_summary
 
 
 @click.group()
@@ -53,5 +54,9 @@ def check(path: Path) -> None:
             if getattr(d.member(member), side) is None:
                 continue
             fl = nominal_flank(d, member, side)
-            click.echo(f"{member}.{side}: ok ({fl.machine.blank.method}, {fl.teeth} teeth)")
+            extra = ""
+            if member == "gear":
+                ratio, lines = zone_summary(d, side)
+                extra = f", contact ratio {ratio:.3f}, {lines} contact lines at 1/16 pitch"
+            click.echo(f"{member}.{side}: ok ({fl.machine.blank.method}, {fl.teeth} teeth{extra})")
     parse_design(read_toml(path), str(path))
