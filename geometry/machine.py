@@ -39,17 +39,23 @@ def rot_z(angle: np.ndarray | float) -> np.ndarray:
                     -2)
 
 
+def turn_z(v: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
+    """Vectors (..., 3) turned about z by angles (...,), without building matrices."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = v[..., 0], v[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y, np.broadcast_to(v[..., 2], np.shape(c * x))],
+                    -1)
+
+
+def turn_axis(v: np.ndarray, axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
+    """Vectors (..., 3) turned about a fixed unit axis by angles (...,) (Rodrigues)."""
+    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
+    return v * c + np.cross(axis, v) * s + np.outer(v @ axis, axis).reshape(v.shape) * (1 - c)
+
+
 def rot_x(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_axis(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotation matrices about a fixed unit axis by angles (...,), shape (..., 3, 3)."""
-    k = np.asarray(axis, float)
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    c, s = np.cos(angle)[..., None, None], np.sin(angle)[..., None, None]
-    return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
 
 
 @dataclass(frozen=True)
@@ -128,10 +134,11 @@ class Machine:
 
     def _to_member(self, r_m: np.ndarray, n_m: np.ndarray, psi: np.ndarray | float
                    ) -> tuple[np.ndarray, np.ndarray]:
-        rot = self.machine_to_member @ rot_axis(self.work_axis, -np.asarray(psi, float))
-        rel = r_m - self.root_apex_machine
-        r_w = np.einsum("...ij,...j->...i", rot, rel) + np.array([0, 0, self.blank.root_apex])
-        n_w = np.einsum("...ij,...j->...i", rot, n_m)
+        psi = np.broadcast_to(np.asarray(psi, float), r_m.shape[:-1])
+        bm = self.machine_to_member.T
+        rel = turn_axis(r_m - self.root_apex_machine, self.work_axis, -psi)
+        r_w = rel @ bm + np.array([0.0, 0.0, self.blank.root_apex])
+        n_w = turn_axis(n_m, self.work_axis, -psi) @ bm
         return r_w, n_w
 
     def formate(self, s: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -158,11 +165,10 @@ class Machine:
         theta, phi = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float))
         zero = np.zeros_like(theta)
         r0_t, dr_t, n_t = self.blade(zero, theta)
-        crad = rot_z(phi) @ self.cutter_rotation
-        r0 = np.einsum("...ij,...j->...i", crad, r0_t) + np.einsum(
-            "...ij,j->...i", rot_z(phi), self.cutter_centre)
-        r1 = np.einsum("...ij,...j->...i", crad, dr_t)
-        n = np.einsum("...ij,...j->...i", crad, n_t)
+        rot = self.cutter_rotation.T
+        r0 = turn_z(r0_t @ rot + self.cutter_centre, phi)
+        r1 = turn_z(dr_t @ rot, phi)
+        n = turn_z(n_t @ rot, phi)
         u = self.work_axis
         w = self.settings.ratio_of_roll * np.array([0.0, 0.0, 1.0]) - u
         c0 = np.einsum("...i,...i->...", n, np.cross(w, r0) + np.cross(u, self.root_apex_machine))
