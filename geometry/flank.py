@@ -77,8 +77,7 @@ class NominalFlank:
         tree = cKDTree(np.column_stack([face[ok], profile[ok]]))
         seeds = np.column_stack([a[ok], b[ok]])
         ff, pp = np.meshgrid(_TABLE, _TABLE, indexing="ij")
-        _, idx = tree.query(np.column_stack([ff.ravel(), pp.ravel()]))
-        params, converged = self._solve(ff.ravel(), pp.ravel(), seeds[idx])
+        params, converged = self._march(ff, pp, tree, seeds)
         inside = (np.abs(ff.ravel()) <= 1.0) & (np.abs(pp.ravel()) <= 1.0)
         if not np.all(converged[inside]):
             j = int(np.flatnonzero(inside & ~converged)[0])
@@ -98,6 +97,33 @@ class NominalFlank:
             RectBivariateSpline(_TABLE, _TABLE, good[:, i].reshape(shape), kx=3, ky=3)
             for i in range(2)
         ]
+
+    def _march(self, ff: np.ndarray, pp: np.ndarray, tree: cKDTree, seeds: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Solve the table ring by ring from the centre, each node warm-started from its
+        neighbour toward the centre, so the table stays on one connected sheet of the flank
+        (a generated surface can fold over itself in the axial plane)."""
+        n = len(_TABLE)
+        c = n // 2
+        ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        ring = np.maximum(np.abs(ii - c), np.abs(jj - c))
+        params = np.full((n, n, 2), np.nan)
+        converged = np.zeros((n, n), bool)
+        for k in range(ring.max() + 1):
+            sel = ring == k
+            fi, pj = ff[sel], pp[sel]
+            if k == 0:
+                guess = seeds[tree.query(np.column_stack([fi, pj]))[1]]
+            else:
+                ni = ii[sel] - np.sign(ii[sel] - c)
+                nj = jj[sel] - np.sign(jj[sel] - c)
+                guess = params[ni, nj]
+                lost = ~converged[ni, nj]
+                if np.any(lost):
+                    guess[lost] = seeds[tree.query(np.column_stack([fi[lost], pj[lost]]))[1]]
+            sol, ok = self._solve(fi, pj, guess)
+            params[sel], converged[sel] = sol, ok
+        return params.reshape(-1, 2), converged.ravel()
 
     def _check_reach(self) -> None:
         corners = np.array([-1.0, 1.0, 1.0, -1.0, 0.0]), np.array([-1.0, -1.0, 1.0, 1.0, 0.0])

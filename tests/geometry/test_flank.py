@@ -191,3 +191,18 @@ def test_flank_point_at_an_axial_plane_location(hypoid: Design) -> None:
     assert np.allclose(fl.axial_map.from_axial(ell, rad), GRID, atol=1e-12)
     at, _ = fl.at_axial(ell, rad)
     assert np.allclose(at, pts, atol=1e-9)
+
+
+@pytest.mark.parametrize("member", ["gear", "pinion"])
+@pytest.mark.parametrize("side", SIDES)
+def test_flank_is_one_smooth_sheet(hypoid: Design, spiral: Design, member: str, side: str) -> None:
+    """No jumps between branches of a folded envelope: bounded second differences, no NaN."""
+    g = np.linspace(-1, 1, 61)
+    for design in (hypoid, spiral):
+        fl = nominal_flank(design, member, side)
+        pts, nrm = fl.evaluate(*np.meshgrid(g, g, indexing="ij"))
+        assert np.all(np.isfinite(pts))
+        step = np.linalg.norm(np.diff(pts, axis=0), axis=2)
+        second = np.linalg.norm(pts[2:] - 2 * pts[1:-1] + pts[:-2], axis=2)
+        assert second.max() < 0.1 * step.mean()
+        assert np.linalg.norm(np.diff(nrm, axis=1), axis=2).max() < 0.05
