@@ -29,13 +29,17 @@ def plot_plan(plan: ScanPlan, design: Design, path: str | Path) -> None:
     colours = {"convex": "tab:blue", "concave": "tab:red"}
     for side in sides:
         lines = [line for line in first_tooth if line.flank == side]
-        for k, line in enumerate(lines):
+        labelled: set[str] = set()
+        for line in lines:
+            colour = colours.get(side, "k") if line.role == "measure" else "tab:orange"
+            label = f"{side} {line.role} lines"
             l_ax, r_ax = axial_coordinates(line.points)
-            ax.plot(r_ax, l_ax, "-", color=colours.get(side, "k"), lw=0.8,
-                    label=f"{side} measure lines" if k == 0 else None)
-            ax.plot(r_ax, l_ax, ".", color=colours.get(side, "k"), ms=2.5)
-            bx.plot(line.face, line.profile, "-", color=colours.get(side, "k"), lw=0.8)
-            bx.plot(line.face, line.profile, ".", color=colours.get(side, "k"), ms=3)
+            ax.plot(r_ax, l_ax, "-", color=colour, lw=0.8,
+                    label=None if label in labelled else label)
+            labelled.add(label)
+            ax.plot(r_ax, l_ax, ".", color=colour, ms=2.5)
+            bx.plot(line.face, line.profile, "-", color=colour, lw=0.8)
+            bx.plot(line.face, line.profile, ".", color=colour, ms=3)
     if plan.kind == "contact-lines" and plan.member == "gear":
         side = sides[0]
         field = ContactAngleField(nominal_flank(design, "gear", side), design)
@@ -55,9 +59,9 @@ def plot_plan(plan: ScanPlan, design: Design, path: str | Path) -> None:
     bx.set_xlabel("face (toe -1, heel +1)")
     bx.set_ylabel("profile (root -1, tip +1)")
     n_targets = plan.n_targets
-    bx.set_title(f"{plan.kind}: {len(plan.lines)} lines, {n_targets} targets "
-                 f"(grey: contact lines every 1/16 pitch)" if plan.kind == "contact-lines"
-                 else f"{plan.kind}: {len(plan.lines)} lines, {n_targets} targets")
+    note = "\ngrey: contact lines every 1/16 pitch" if plan.kind == "contact-lines" else ""
+    bx.set_title(f"{plan.kind}: {len(plan.lines)} lines, {n_targets} targets{note}",
+                 fontsize=10)
     bx.set_xlim(-1.1, 1.1)
     bx.set_ylim(-1.1, 1.1)
     bx.set_aspect("equal")

@@ -19,6 +19,7 @@ import numpy as np
 from geometry.errors import BadInput
 
 PLAN_VERSION = 1
+ROLES = ("measure", "validation")
 
 
 @dataclass
@@ -56,6 +57,7 @@ class ScanLine:
     psi: float | None = None
     tooth: int = 0
     flank: str = ""
+    role: str = "measure"  # 'measure' (builds the model) or 'validation' (checks it)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -101,6 +103,7 @@ class ScanPlan:
                     "psi": None if line.psi is None else float(line.psi),
                     "tooth": line.tooth,
                     "flank": line.flank or self.flank,
+                    "role": line.role,
                     "targets": [
                         {
                             "point": _vec(line.points[j]),
@@ -246,8 +249,11 @@ def _parse_plan(data: Any, where: str) -> ScanPlan:
                 f"{lwhere}.targets[{j}].probe_centre lies {offset[j]:.6f} mm from its point: "
                 f"expected the probe radius {radius} mm"
             )
-        tooth = raw.get("tooth", 0) if isinstance(raw, dict) else 0
-        line_flank = raw.get("flank", flank) if isinstance(raw, dict) else flank
+        tooth = raw.get("tooth", 0)
+        line_flank = raw.get("flank", flank)
+        role = raw.get("role", "measure")
+        if role not in ROLES:
+            raise BadInput(f"{lwhere}.role = {role!r}: expected 'measure' or 'validation'")
         lines.append(
             ScanLine(
                 id=line_id,
@@ -259,6 +265,7 @@ def _parse_plan(data: Any, where: str) -> ScanPlan:
                 psi=psi,
                 tooth=int(tooth),
                 flank=str(line_flank),
+                role=role,
             )
         )
     return ScanPlan(

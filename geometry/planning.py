@@ -80,7 +80,8 @@ def _solve_coordinate(psi: Callable[[np.ndarray, np.ndarray], np.ndarray],
 
 
 def contact_lines(field: ContactAngleField, n_lines: int, n_points: int, face_limit: float,
-                  profile_limit: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
+                  profile_limit: float, levels: np.ndarray | None = None
+                  ) -> list[tuple[float, np.ndarray, np.ndarray]]:
     """Measure lines as (psi, face, profile), points root to tip, lines toe to heel.
 
     All lines are solved together: one vectorized Newton per stage over every line's samples.
@@ -93,7 +94,8 @@ def contact_lines(field: ContactAngleField, n_lines: int, n_points: int, face_li
     d_face = float(np.mean(np.gradient(psi_grid, gf[:, 0], axis=0)))
     d_prof = float(np.mean(np.gradient(psi_grid, gp[0], axis=1)))
     by_profile = abs(d_face) * face_limit >= abs(d_prof) * profile_limit
-    levels = _levels(field, psi_grid, n_lines)
+    if levels is None:
+        levels = _levels(field, psi_grid, n_lines)
     free_limit, solved_limit = (profile_limit, face_limit) if by_profile else (
         face_limit, profile_limit)
     slope, cross = (d_face, d_prof) if by_profile else (d_prof, d_face)
@@ -200,14 +202,29 @@ def _equal_arc(field: ContactAngleField, levels: np.ndarray,
     return out
 
 
+def validation_levels(measure: np.ndarray, n: int) -> np.ndarray:
+    """psi of n validation lines: midway between neighbouring measure lines, spread evenly
+    over the middle of the flank (where the contact pattern, and so the wear, runs)."""
+    mids = 0.5 * (measure[1:] + measure[:-1])
+    if n > len(mids):
+        raise BadInput(f"--validation-lines = {n}: at most {len(mids)} fit between "
+                       f"{len(measure)} measure lines")
+    spread = np.linspace(0.15, 0.85, n) if n > 1 else np.array([0.5])
+    picks = np.unique(np.round(spread * (len(mids) - 1)).astype(int))
+    if len(picks) < n:
+        picks = np.unique(np.round(np.linspace(0, len(mids) - 1, n)).astype(int))
+    return mids[picks]
+
+
 def _make_line(flank: NominalFlank, line_id: int, face: np.ndarray, prof: np.ndarray,
-               radius: float, tooth: int, side: str, psi: float | None) -> ScanLine:
+               radius: float, tooth: int, side: str, psi: float | None,
+               role: str = "measure") -> ScanLine:
     pts, nrm = flank.evaluate(face, prof)
     if tooth:
         turn = rot_z(tooth * flank.pitch)
         pts, nrm = pts @ turn.T, nrm @ turn.T
     return ScanLine(id=line_id, points=pts, normals=nrm, probe_centres=pts + radius * nrm,
-                    face=face, profile=prof, psi=psi, tooth=tooth, flank=side)
+                    face=face, profile=prof, psi=psi, tooth=tooth, flank=side, role=role)
 
 
 def _teeth(teeth: Sequence[int], n: int) -> list[int]:
@@ -225,8 +242,12 @@ def _check_radius(radius: float) -> None:
 def contact_line_plan(design: Design, flank: str = "convex", lines: int = 17, points: int = 31,
                       probe_radius: float = 1.0, teeth: Sequence[int] = (0,),
                       face_margin: float = 0.1, profile_margin: float = 0.1,
-                      member: str = "gear") -> ScanPlan:
-    """The papers' plan: measure lines along contact lines, points root to tip."""
+                      member: str = "gear", validation: int = 0) -> ScanPlan:
+    """The papers' plan: measure lines along contact lines, points root to tip.
+
+    ``validation`` extra contact lines (role 'validation') lie midway between measure lines:
+    measured, never used to build the model, used for the error table.
+    """
     if member != "gear":
         raise BadInput(f"member {member!r}: contact-line plans are defined on the gear "
                        "(use --kind grid for the pinion)")
@@ -238,10 +259,17 @@ def contact_line_plan(design: Design, flank: str = "convex", lines: int = 17, po
     out: list[ScanLine] = []
     for side in _sides(flank):
         fl = nominal_flank(design, "gear", side)
-        traced = contact_lines(ContactAngleField(fl, design), lines, points, fl_lim, pr_lim)
+        field = ContactAngleField(fl, design)
+        traced = [(t, "measure") for t in contact_lines(field, lines, points, fl_lim, pr_lim)]
+        if validation:
+            levels = validation_levels(np.sort([t[0][0] for t in traced]), validation)
+            traced += [(t, "validation") for t in contact_lines(field, len(levels), points,
+                                                                fl_lim, pr_lim, levels)]
+            traced.sort(key=lambda item: float(np.mean(item[0][1])))
         for tooth in tooth_list:
-            for psi, face, prof in traced:
-                out.append(_make_line(fl, len(out), face, prof, probe_radius, tooth, side, psi))
+            for (psi, face, prof), role in traced:
+                out.append(_make_line(fl, len(out), face, prof, probe_radius, tooth, side, psi,
+                                      role))
     return ScanPlan(member="gear", flank=flank, probe_radius=probe_radius, gear_pair=pair,
                     lines=out, kind="contact-lines", design_hash=design.hash, teeth=tooth_list)
 

@@ -38,6 +38,8 @@ def _teeth(text: str) -> list[int]:
               help="Measure lines (contact-line plans).")
 @click.option("--points", "n_points", type=int, default=31, show_default=True,
               help="Points per measure line, root to tip (contact-line plans).")
+@click.option("--validation-lines", "n_validation", type=int, default=0, show_default=True,
+              help="Extra contact lines between the measure lines that check the model.")
 @click.option("--rows", type=int, default=5, show_default=True, help="Profile rows (grid).")
 @click.option("--cols", type=int, default=9, show_default=True, help="Face columns (grid).")
 @click.option("--probe-radius", type=float, default=1.0, show_default=True, help="Ball radius, mm.")
@@ -50,14 +52,15 @@ def _teeth(text: str) -> list[int]:
               help="Plan JSON to write.")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Plan picture (PNG).")
 def plan(design_path: Path, member: str, flank: str, kind: str, n_lines: int, n_points: int,
-         rows: int, cols: int, probe_radius: float, teeth: str, face_margin: float,
-         profile_margin: float, output: Path, plot: Path | None) -> None:
+         n_validation: int, rows: int, cols: int, probe_radius: float, teeth: str,
+         face_margin: float, profile_margin: float, output: Path, plot: Path | None) -> None:
     """Plan a scan of DESIGN's flank along contact lines (the papers' way) or on a grid."""
     design = load_design(design_path)
     start = time.perf_counter()
     if kind == "contact-lines":
         scan = contact_line_plan(design, flank, n_lines, n_points, probe_radius, _teeth(teeth),
-                                 face_margin, profile_margin, member=member)
+                                 face_margin, profile_margin, member=member,
+                                 validation=n_validation)
     else:
         scan = grid_plan(design, member, flank, rows, cols, probe_radius, _teeth(teeth),
                          face_margin, profile_margin)

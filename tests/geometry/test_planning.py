@@ -157,3 +157,20 @@ def test_plan_command_writes_plan_and_picture(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr
     assert len(ScanPlan.load(out).lines) == 17
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+def test_validation_lines_lie_between_measure_lines(hypoid: Design, tmp_path: Path) -> None:
+    p = contact_line_plan(hypoid, "convex", lines=17, points=31, validation=4)
+    measure = sorted(line.psi for line in p.lines if line.role == "measure")
+    check = [line for line in p.lines if line.role == "validation"]
+    assert len(measure) == 17 and len(check) == 4 and all(len(ln) == 31 for ln in check)
+    step = LINE_SPACING * 2 * np.pi / hypoid.gear.blank.teeth
+    for line in check:
+        below = max(m for m in measure if m < line.psi)
+        above = min(m for m in measure if m > line.psi)
+        assert abs(line.psi - 0.5 * (below + above)) < 1e-12 and above - below < 3.01 * step
+    p.save(tmp_path / "v.json")
+    again = ScanPlan.load(tmp_path / "v.json")
+    assert [ln.role for ln in again.lines] == [ln.role for ln in p.lines]
+    with pytest.raises(BadInput, match="validation-lines"):
+        contact_line_plan(hypoid, "convex", lines=3, validation=3)
