@@ -13,10 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	mkdir -p demo-out
-	$(BIN)/toothscan plan examples/hypoid-6x37.toml --member gear --flank convex \
-		--kind contact-lines --lines 17 --points 31 --probe-radius 1.0 \
-		-o demo-out/plan.json --plot demo-out/plan.png
+	$(BIN)/toothscan demo -o demo-out
 
 test: $(STAMP)
 	$(BIN)/ruff check .

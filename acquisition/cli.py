@@ -12,10 +12,22 @@ import click
 
 from geometry.errors import BadInput
 
-# (module under acquisition.commands, attribute): each module owns its subcommand(s).
+# (module under acquisition.commands, command name): each module owns its subcommand(s).
 COMMANDS: list[tuple[str, str]] = [
     ("plan", "plan"),
     ("design", "design"),
+    ("scan", "scan"),
+    ("scan", "resume"),
+    ("runs", "runs"),
+    ("runs", "show"),
+    ("transfer", "export"),
+    ("transfer", "import"),
+    ("reprocess", "reprocess"),
+    ("simulate", "simulate"),
+    ("instrument", "instrument"),
+    ("reconstruct", "reconstruct"),
+    ("demo", "demo"),
+    ("report", "report"),
 ]
 
 
@@ -23,13 +35,14 @@ class ToothscanGroup(click.Group):
     """Loads subcommands lazily so ``toothscan --help`` stays fast."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(name.replace("_", "-") for _, name in COMMANDS)
+        return sorted(name for _, name in COMMANDS)
 
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
-        for module, attr in COMMANDS:
-            if attr.replace("_", "-") == cmd_name:
+        for module, name in COMMANDS:
+            if name == cmd_name:
                 mod = importlib.import_module(f"acquisition.commands.{module}")
-                return getattr(mod, attr)
+                return next(obj for obj in vars(mod).values()
+                            if isinstance(obj, click.Command) and obj.name == name)
         return None
 
 

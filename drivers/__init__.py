@@ -1,1 +1,16 @@
-"""toothscan drivers package."""
+"""toothscan drivers: the Instrument interface, protocol codecs, transports and drivers.
+
+``open_instrument(url)`` creates the driver for an instrument URL; ``register_scheme`` adds
+schemes (the in-process ``sim://`` is registered by ``acquisition``).
+"""
+
+from drivers.modbus_driver import factory_modbus
+from drivers.serial_driver import factory_serial
+from drivers.urls import open_instrument, parse_url, register_scheme, schemes
+
+for _scheme in ("serial", "socket", "rfc2217"):
+    register_scheme(_scheme, factory_serial)
+for _scheme in ("modbus+tcp", "modbus+rtu"):
+    register_scheme(_scheme, factory_modbus)
+
+__all__ = ["open_instrument", "parse_url", "register_scheme", "schemes"]

@@ -1,0 +1,42 @@
+"""``toothscan instrument URL identify|status|home``: a quick check at the machine."""
+
+from __future__ import annotations
+
+import click
+
+from drivers.instrument import InstrumentError
+
+
+@click.command()
+@click.argument("url")
+@click.argument("action", type=click.Choice(["identify", "status", "home"]))
+def instrument(url: str, action: str) -> None:
+    """Connect to the instrument at URL and identify it, show its status, or home it.
+
+    URL: serial:///dev/ttyUSB0?baud=115200, socket://HOST:PORT, modbus+tcp://HOST:PORT?unit=1,
+    modbus+rtu:///dev/ttyUSB1?baud=115200, modbus+rtu://socket://HOST:PORT or sim://?...
+    """
+    from acquisition.instruments import open_instrument
+
+    inst = open_instrument(url)
+    try:
+        inst.connect()
+        if action == "identify":
+            for key, value in inst.identify().to_dict().items():
+                click.echo(f"{key}: {value}")
+        elif action == "status":
+            st = inst.status()
+            click.echo(f"state: {st.state}")
+            click.echo(f"homed: {'yes' if st.homed else 'no'}")
+            click.echo(f"probe_radius: {st.probe_radius:g} mm")
+            click.echo("position: " + ", ".join(f"{v:.4f}" for v in st.position) + " mm")
+            if st.alarm_code:
+                click.echo(f"alarm: {st.alarm_code} {st.alarm_text}")
+        else:
+            inst.home()
+            click.echo("homed")
+    except InstrumentError as exc:
+        click.echo(f"toothscan: instrument: {exc}", err=True)
+        raise SystemExit(1) from None
+    finally:
+        inst.close()

@@ -1,0 +1,65 @@
+"""``toothscan reconstruct``: the digital real tooth surface of a scan given as CSV."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import click
+
+from geometry.errors import BadInput
+
+
+@click.command()
+@click.argument("points_csv", metavar="POINTS.csv", type=click.Path(path_type=Path))
+@click.option("--probe-radius", type=float, required=True, help="Ball radius, mm.")
+@click.option("--design", "design_path", type=click.Path(path_type=Path), default=None,
+              help="Design file: deviations and segmentation against the nominal flank.")
+@click.option("--member", type=click.Choice(["gear", "pinion"]), default="gear",
+              show_default=True)
+@click.option("--flank", type=click.Choice(["convex", "concave"]), default="convex",
+              show_default=True)
+@click.option("--validation", type=click.Path(path_type=Path), default=None,
+              help="CSV of validation lines (measured, not used to build the model).")
+@click.option("--segmentation", type=click.Choice(["auto", "improved", "papers"]),
+              default="auto", show_default=True)
+@click.option("--tolerance", type=float, default=None,
+              help="Local-interpolation tolerance, µm (default 3 sigma of the noise).")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Output directory.")
+@click.option("--step", is_flag=True, help="Also write model.step (needs cadquery-ocp).")
+def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None, member: str,
+                flank: str, validation: Path | None, segmentation: str,
+                tolerance: float | None, output: Path, step: bool) -> None:
+    """Build the NURBS model, wear segmentation, deviation maps and report of POINTS.csv."""
+    from reconstruct.outputs import write_outputs
+    from reconstruct.pipeline import Options
+    from reconstruct.pipeline import reconstruct as run
+    from reconstruct.scan import read_points_csv
+
+    if not math.isfinite(probe_radius) or probe_radius < 0:
+        raise BadInput(f"--probe-radius {probe_radius!r}: expected a number of mm >= 0")
+    if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
+        raise BadInput(f"--tolerance {tolerance!r}: expected a positive number of µm")
+    scan = read_points_csv(points_csv)
+    val = read_points_csv(validation, min_lines=1) if validation is not None else None
+    nominal = None
+    if design_path is not None:
+        from geometry.design import load_design
+        from geometry.flank import nominal_flank
+
+        nominal = nominal_flank(load_design(design_path), member=member, side=flank)
+    opts = Options(segmentation=segmentation,
+                   tolerance=None if tolerance is None else tolerance * 1e-3)
+    result = run(scan, probe_radius, nominal, val, opts=opts)
+    files = write_outputs(result, output, step=step)
+    s = result.summary
+    click.echo(f"{scan.n_lines} lines, {len(scan.centres)} points -> {output}/ "
+               f"(wear area {100 * s['area_ratio']:.1f} %, {s['toothscan']['time_s']:.2f} s)")
+    if s["toothscan"]["mean_normal_um"] is not None:
+        click.echo(f"normal error at validation: baseline "
+                   f"{s['baseline']['mean_normal_um']:.2f} / {s['baseline']['max_normal_um']:.2f}"
+                   f" µm, toothscan {s['toothscan']['mean_normal_um']:.2f} / "
+                   f"{s['toothscan']['max_normal_um']:.2f} µm (mean / max)")
+    if step and "step" not in files:
+        click.echo("model.step skipped: cadquery-ocp is not installed", err=True)

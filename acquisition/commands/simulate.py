@@ -1,0 +1,79 @@
+"""``toothscan simulate``: serve a simulated instrument on real transports until stopped."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+
+import click
+
+from geometry.design import load_design
+from geometry.errors import BadInput
+
+
+@click.command()
+@click.option("--design", "design_path", type=click.Path(path_type=Path), required=True,
+              help="Design file (TOML) of the gear set on the instrument.")
+@click.option("--scenario", default="severe", show_default=True,
+              help="Wear scenario: new, mild, severe, pitted.")
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0),
+              help="Seed of the part and its noise (and of the fault draws).")
+@click.option("--member", default="gear", show_default=True, type=click.Choice(["gear", "pinion"]))
+@click.option("--noise-um", default=0.3, show_default=True, type=click.FloatRange(0.0),
+              help="Measurement noise sigma per coordinate, µm.")
+@click.option("--probe-radius", default=1.0, show_default=True, type=float,
+              help="Ball radius at start, mm.")
+@click.option("--serial", "serial", multiple=True, metavar="pty|socket://HOST:PORT|TTY",
+              help="Serve the serial protocol here (repeatable).")
+@click.option("--modbus-tcp", multiple=True, metavar="HOST:PORT",
+              help="Serve Modbus TCP here (repeatable; port 0 picks a free port).")
+@click.option("--modbus-rtu", multiple=True, metavar="pty|socket://HOST:PORT|TTY",
+              help="Serve Modbus RTU here (repeatable).")
+@click.option("--unit", default=1, show_default=True, type=click.IntRange(1, 247),
+              help="Modbus unit (device) id.")
+@click.option("--baud", default=115200, show_default=True, type=click.IntRange(50, 4_000_000),
+              help="Line rate the serial output is paced at (8N1: baud/10 bytes/s).")
+@click.option("--no-pacing", is_flag=True, help="Send serial output at memory speed.")
+@click.option("--faults", default="", metavar="KIND=RATE,...",
+              help="Fault rates, e.g. corrupt=1e-3,drop=1e-3,delay=1e-3,delay_s=0.2.")
+@click.option("--accel", default=1.0, show_default=True, type=click.FloatRange(0.0),
+              help="Timing: 1 real time, larger faster, 0 no delays.")
+def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um: float,
+             probe_radius: float, serial: tuple[str, ...], modbus_tcp: tuple[str, ...],
+             modbus_rtu: tuple[str, ...], unit: int, baud: int, no_pacing: bool, faults: str,
+             accel: float) -> None:
+    """Serve a simulated instrument; print one endpoint per line; stop on SIGINT or SIGTERM."""
+    from simulator.faults import FaultConfig
+    from simulator.instrument import SimInstrument, Timing
+    from simulator.serve import SimServers
+
+    if not (serial or modbus_tcp or modbus_rtu):
+        raise BadInput("simulate: give at least one of --serial, --modbus-tcp, --modbus-rtu")
+    config = FaultConfig.parse(faults, seed=seed)
+    inst = SimInstrument(load_design(design_path), scenario=scenario, seed=seed,
+                         noise_um=noise_um, probe_radius=probe_radius, member=member,
+                         faults=config, timing=Timing(accel=accel or None))
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    servers = SimServers(inst, faults=config, baud=baud, pacing=not no_pacing, unit=unit)
+    try:
+        for where in serial:
+            servers.add_serial(where)
+        for where in modbus_tcp:
+            servers.add_modbus_tcp(where)
+        for where in modbus_rtu:
+            servers.add_modbus_rtu(where)
+        for line in servers.endpoints:
+            click.echo(line)
+        click.echo(f"serving {inst.identity().model} seed {seed} ({scenario}); "
+                   "stop with Ctrl-C", err=True)
+        while not stop.wait(0.2):
+            pass
+    except OSError as exc:
+        raise BadInput(f"simulate: cannot serve: {exc.strerror or exc}") from None
+    finally:
+        servers.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    click.echo("simulator stopped", err=True)

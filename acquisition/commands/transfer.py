@@ -1,0 +1,84 @@
+"""``toothscan export`` and ``toothscan import``: runs to and from JSONL and CSV files."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import click
+
+from acquisition.csvio import export_csv, import_csv
+from acquisition.jsonl import JsonlWriter, read_jsonl
+from acquisition.store import RunStore
+from geometry.errors import BadInput
+
+
+@click.command()
+@click.argument("run")
+@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@click.option("--format", "fmt", type=click.Choice(["csv", "jsonl"]), required=True)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False))
+@click.option("--tooth", type=int, default=None, help="CSV: only the lines of this tooth.")
+@click.option("--flank", type=click.Choice(["concave", "convex"]), default=None,
+              help="CSV: only the lines of this flank.")
+def export(run: str, db: str, fmt: str, output: str, tooth: int | None,
+           flank: str | None) -> None:
+    """Export a run: the committed lines as CSV, or every document as JSONL."""
+    with RunStore(db, create=False) as store:
+        run_id = store.resolve(run)
+        if fmt == "csv":
+            n = export_csv(store, run_id, output, tooth, flank)
+            click.echo(f"{run_id}: {n} samples -> {output}")
+            return
+        n = 0
+        with JsonlWriter(output) as writer:
+            for name, doc in store.replay(run_id):
+                writer(name, doc)
+                n += 1
+        click.echo(f"{run_id}: {n} documents -> {output}")
+
+
+@click.command(name="import")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@click.option("--probe-radius", type=float, default=None,
+              help="Ball radius, mm (CSV only: a JSONL run carries its own).")
+@click.option("--part", default=None, help="Serial number of the part (CSV only).")
+@click.option("--operator", default="", help="Operator (CSV only).")
+def import_(file: str, db: str, probe_radius: float | None, part: str | None,
+            operator: str) -> None:
+    """Import a run from JSONL (as exported) or CSV (line,index,x,y,z[,nx,ny,nz])."""
+    path = Path(file)
+    with RunStore(db) as store:
+        if path.suffix.lower() == ".csv":
+            if probe_radius is None or probe_radius <= 0:
+                raise BadInput(f"{path}: a CSV import needs --probe-radius (mm, > 0)")
+            run_id = import_csv(store, path, probe_radius, operator,
+                                {"serial": part} if part else {})
+        else:
+            run_id = import_jsonl(store, path)
+    click.echo(run_id)
+
+
+def import_jsonl(store: RunStore, path: Path) -> str:
+    """Store every document of a JSONL file in one transaction; returns the run id."""
+    run_ids: list[str] = []
+    with store.deferred():
+        for lineno, name, doc in read_jsonl(path):
+            if name == "start" and doc["run_id"] not in run_ids:
+                if run_ids:
+                    raise BadInput(f"{path}:{lineno}: a second run in one file")
+                if store.has_run(doc["run_id"]):
+                    raise BadInput(f"{path}:{lineno}: run {doc['run_id']} is already in "
+                                   f"{store.path}")
+                run_ids.append(doc["run_id"])
+            elif not run_ids or doc["run_id"] != run_ids[0]:
+                raise BadInput(f"{path}:{lineno}: {name} document before the start of its run")
+            try:
+                store(name, doc)
+            except (ValueError, KeyError, sqlite3.IntegrityError) as exc:
+                raise BadInput(f"{path}:{lineno}: {exc}") from None
+    if not run_ids:
+        raise BadInput(f"{path}: no documents")
+    return run_ids[0]
+

@@ -1,0 +1,120 @@
+"""The end-to-end demo on the embedded defaults (the source papers' 6 x 37 hypoid gear).
+
+Starts the simulated instrument behind a real pseudo-terminal (serial protocol) and a Modbus
+TCP port on 127.0.0.1, plans the gear's convex flank along contact lines (plus validation
+lines), scans it over the serial protocol with live reconstruction, stores the run in
+SQLite, rebuilds it offline from the store, checks that offline equals live, and writes the
+report. Every server, port and pseudo-terminal it opened is released when it returns,
+including after Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquisition.instruments import connect_instrument
+from acquisition.rebuild import EXAMPLES, rebuild
+from acquisition.report import write_run_report
+from acquisition.run import run_scan
+from acquisition.store import RunStore
+from geometry.design import load_design
+from geometry.flank import nominal_flank
+from geometry.planning import contact_line_plan
+
+DEFAULT_DESIGN = EXAMPLES / "hypoid-6x37.toml"
+
+
+@dataclass
+class DemoResult:
+    run_id: str
+    exit_status: str
+    endpoints: list[str]
+    identity_modbus: dict[str, Any]
+    live_offline_max_diff: float
+    summary: dict[str, Any]
+    files: dict[str, Path]
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def model_difference(a: Any, b: Any) -> float:
+    """Largest difference between two NURBS models: knots, weights and control points (mm)."""
+    da, db = a.to_dict(), b.to_dict()
+    diffs = [0.0]
+    for key in ("knots_u", "knots_v", "control_points", "weights"):
+        x, y = np.asarray(da[key], float), np.asarray(db[key], float)
+        if x.shape != y.shape:
+            return float("inf")
+        diffs.append(float(np.max(np.abs(x - y))) if x.size else 0.0)
+    return max(diffs)
+
+
+def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validation: int = 4,
+             scenario: str = "severe", seed: int = 1, accel: float | None = 20.0,
+             probe_radius: float = 1.0, progress: bool = True,
+             say: Callable[[str], None] = print) -> DemoResult:
+    """Run the whole job; returns what it did and where it wrote it."""
+    from reconstruct.live import LiveReconstruction
+    from simulator.instrument import SimInstrument, Timing
+    from simulator.serve import SimServers
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    clock: dict[str, float] = {}
+    t0 = time.perf_counter()
+    design = load_design(DEFAULT_DESIGN)
+    plan = contact_line_plan(design, "convex", lines=lines, points=points,
+                             probe_radius=probe_radius, validation=validation)
+    plan.save(out / "plan.json")
+    clock["plan_s"] = time.perf_counter() - t0
+    say(f"plan: {design.name} gear convex flank, {len(plan.lines)} contact lines "
+        f"({validation} for validation) x {points} points -> {out / 'plan.json'}")
+
+    sim = SimInstrument(design, scenario=scenario, seed=seed, noise_um=0.3,
+                        probe_radius=probe_radius, timing=Timing(accel=accel))
+    db = out / "runs.db"
+    with SimServers(sim, pacing=True) as servers:
+        serial = servers.add_serial("pty")
+        modbus = servers.add_modbus_tcp("127.0.0.1:0")
+        for endpoint in servers.endpoints:
+            say(f"simulator ({scenario}, seed {seed}) {endpoint}")
+        probe = connect_instrument(f"modbus+tcp://{modbus}?unit=1")
+        try:
+            identity = probe.identify().to_dict()
+        finally:
+            probe.close()
+        say(f"modbus-tcp identify: {identity['model']} firmware {identity['firmware']}")
+
+        flank = nominal_flank(design, "gear", "convex")
+        ids = {line.id for line in plan.lines if line.role == "validation"}
+        live = LiveReconstruction(flank, validation=ids)
+        t1 = time.perf_counter()
+        with RunStore(db) as store:
+            instrument = connect_instrument(f"serial://{serial}?baud=115200")
+            try:
+                run = run_scan(plan, instrument, store, subscribers=[live], progress=progress,
+                               operator="demo", part={"serial": "demo-6x37"},
+                               jsonl=out / "run.jsonl")
+            finally:
+                instrument.close()
+        clock["scan_s"] = time.perf_counter() - t1
+    say(f"run {run.run_id}: {run.exit_status}, {run.n_lines} lines, {run.n_samples} samples, "
+        f"{run.n_faults} faults, {clock['scan_s']:.1f} s over the serial line")
+    if live.result is None:
+        raise RuntimeError(f"run {run.run_id} ended {run.exit_status}: {run.reason}")
+
+    t2 = time.perf_counter()
+    with RunStore(db, create=False) as store:
+        built = rebuild(store, run.run_id, design=design)
+        diff = model_difference(live.result.model, built.result.model)
+        files = write_run_report(store, built, out)
+    clock["offline_s"] = time.perf_counter() - t2
+    files["db"], files["jsonl"], files["plan"] = db, out / "run.jsonl", out / "plan.json"
+    clock["total_s"] = time.perf_counter() - t0
+    return DemoResult(run.run_id, run.exit_status, list(servers.endpoints), identity, diff,
+                      built.result.summary, files, clock)

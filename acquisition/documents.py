@@ -1,0 +1,101 @@
+"""The document stream of a run: names, subscribers, and conversion to and from JSON.
+
+A document is ``(name, doc)`` with ``doc`` a dict (see ``docs/interfaces.md``). In process,
+``samples`` documents carry numpy arrays; :func:`to_json` turns them into lists and
+:func:`from_json` turns them back, exactly (floats round-trip through ``repr``).
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+Subscriber = Callable[[str, dict[str, Any]], None]
+
+EXIT_STATUSES = ("success", "abort", "fail")
+
+
+def new_run_id(now: float | None = None) -> str:
+    """A sortable, unique run id: UTC time of the start plus 4 random hex digits."""
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(time.time() if now is None else now))
+    return f"{stamp}-{secrets.token_hex(2)}"
+
+
+def to_jsonable(doc: dict[str, Any]) -> dict[str, Any]:
+    """A copy of ``doc`` with numpy arrays and scalars turned into plain lists and numbers."""
+    return {key: _plain(value) for key, value in doc.items()}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def to_json(name: str, doc: dict[str, Any]) -> str:
+    """One JSONL line (without newline): ``{"name": ..., "doc": {...}}``."""
+    return json.dumps({"name": name, "doc": to_jsonable(doc)}, separators=(",", ":"))
+
+
+def samples_arrays(doc: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``seq`` (int64), ``index`` (int32) and ``xyz`` ((k, 3)) arrays of a samples doc."""
+    seq = np.asarray(doc["seq"], dtype=np.int64).reshape(-1)
+    index = np.asarray(doc["index"], dtype=np.int32).reshape(-1)
+    xyz = np.asarray(doc["xyz"], dtype=float).reshape(-1, 3)
+    return seq, index, xyz
+
+
+REQUIRED: dict[str, tuple[str, ...]] = {
+    "start": ("run_id", "time", "plan", "design_hash", "instrument", "operator", "part",
+              "probe_radius"),
+    "line_start": ("run_id", "line_id", "tooth", "flank", "n_targets", "attempt", "time"),
+    "samples": ("run_id", "line_id", "attempt", "seq", "index", "xyz"),
+    "line_end": ("run_id", "line_id", "attempt", "n_samples", "time"),
+    "fault": ("run_id", "line_id", "kind", "command", "detail", "action", "time"),
+    "stop": ("run_id", "exit_status", "reason", "time", "n_lines", "n_samples"),
+}
+
+
+def check_document(name: Any, doc: Any) -> None:
+    """Raise ValueError (one line) unless ``(name, doc)`` is a well-formed document."""
+    if name not in REQUIRED:
+        raise ValueError(f"unknown document name {name!r}")
+    if not isinstance(doc, dict):
+        raise ValueError(f"{name} document is not an object")
+    missing = [key for key in REQUIRED[name] if key not in doc]
+    if missing:
+        raise ValueError(f"{name} document lacks {', '.join(missing)}")
+    if not isinstance(doc["run_id"], str) or not doc["run_id"]:
+        raise ValueError(f"{name} document: run_id must be a non-empty string")
+    for key in ("line_id", "attempt", "n_targets", "n_samples", "tooth", "n_lines"):
+        if key in REQUIRED[name] and not _is_int(doc[key]) and not (
+            key == "line_id" and name == "fault" and doc[key] is None
+        ):
+            raise ValueError(f"{name} document: {key} = {doc[key]!r} is not an integer")
+    if name == "samples":
+        try:
+            seq, index, xyz = samples_arrays(doc)
+        except (TypeError, ValueError):
+            raise ValueError("samples document: seq, index, xyz are not numeric arrays") from None
+        if not len(seq) == len(index) == len(xyz):
+            raise ValueError("samples document: seq, index and xyz differ in length")
+        if not np.isfinite(xyz).all():
+            raise ValueError("samples document: xyz holds a non-finite value")
+    if name == "stop" and doc["exit_status"] not in EXIT_STATUSES:
+        raise ValueError(f"stop document: exit_status {doc['exit_status']!r} is not one of "
+                         f"{', '.join(EXIT_STATUSES)}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)

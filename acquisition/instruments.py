@@ -1,0 +1,33 @@
+"""Instrument URLs as the tool knows them: the drivers' schemes plus ``sim://``."""
+
+from __future__ import annotations
+
+from acquisition.engine import identify
+from drivers.instrument import Instrument, InstrumentError
+from drivers.urls import open_instrument as open_driver
+from drivers.urls import register_scheme
+from geometry.errors import BadInput
+
+
+def open_instrument(url: str) -> Instrument:
+    """The (unconnected) instrument for ``url``; BadInput for an unknown scheme or bad options."""
+    from acquisition.sim import SimAdapter
+
+    register_scheme("sim", SimAdapter.from_url)
+    return open_driver(url)
+
+
+def connect_instrument(url: str) -> Instrument:
+    """Open and connect; BadInput if the instrument cannot be reached."""
+    instrument = open_instrument(url)
+    try:
+        instrument.connect()
+    except (InstrumentError, OSError) as exc:
+        instrument.close()
+        raise BadInput(f"cannot reach instrument {url}: {exc}") from None
+    try:
+        identify(instrument)
+    except BadInput:
+        instrument.close()
+        raise
+    return instrument

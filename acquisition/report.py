@@ -1,0 +1,209 @@
+"""The run report: a static ``report.html`` with everything a metrology engineer hands on.
+
+Design and plan summary with the plan picture, the deviation topography (face x profile, µm)
+with the five form terms, the wear segmentation with its area ratio, the comparison table in
+the form of the papers' Table 4, the error plots, and the run's faults and timings. It sits
+beside the reconstruction outputs (model.json, mesh.ply, ...) and links them.
+"""
+
+from __future__ import annotations
+
+import datetime
+import html
+from pathlib import Path
+from typing import Any
+
+from acquisition.rebuild import Rebuilt
+from acquisition.store import RunStore
+from geometry.plan import ScanPlan
+
+# The papers' Table 4 after 5000 km (area-weighted interpolation, their method).
+PAPERS_5000KM = {
+    "points": ("135", "231"),
+    "meshes": ("112", "314"),
+    "time_s": ("3", "8"),
+    "area_ratio": ("0 %", "40.1 %"),
+    "mean_de_um": ("4.64", "2.42"),
+    "max_de_um": ("9.40", "3.57"),
+}
+
+ROWS = [
+    ("points", "Number of points"),
+    ("meshes", "Number of meshes"),
+    ("time_s", "Calculation time / s"),
+    ("area_ratio", "Area ratio of local segmented regions"),
+    ("mean_de_um", "Average absolute error Δe / µm"),
+    ("max_de_um", "Maximum absolute error Δe / µm"),
+    ("mean_normal_um", "Average normal error / µm"),
+    ("max_normal_um", "Maximum normal error / µm"),
+    ("mean_true_um", "Average error against the true flank / µm"),
+    ("max_true_um", "Maximum error against the true flank / µm"),
+]
+
+
+def _cell(key: str, value: Any) -> str:
+    if value is None:
+        return "—"
+    if key == "area_ratio":
+        return f"{100 * value:.1f} %"
+    if key == "time_s":
+        return f"{value:.3f}"
+    if isinstance(value, float):
+        return f"{value:.2f}"
+    return str(value)
+
+
+def comparison_rows(summary: dict[str, Any]) -> list[list[str]]:
+    """Rows of the Table-4 comparison: label, baseline, toothscan, papers (baseline / theirs)."""
+    rows = []
+    for key, label in ROWS:
+        base, ours = summary["baseline"].get(key), summary["toothscan"].get(key)
+        if base is None and ours is None:
+            continue
+        papers = PAPERS_5000KM.get(key)
+        rows.append([label, _cell(key, base), _cell(key, ours),
+                     f"{papers[0]} / {papers[1]}" if papers else "—"])
+    return rows
+
+
+def line_timings(store: RunStore, run_id: str) -> list[dict[str, Any]]:
+    """Per attempt: line id, attempt, start time, duration s, samples, from the stored run."""
+    open_lines: dict[tuple[int, int], dict[str, Any]] = {}
+    out = []
+    for name, doc in store.replay(run_id):
+        if name == "line_start":
+            key = (doc["line_id"], doc.get("attempt", 1))
+            open_lines[key] = {"line_id": doc["line_id"], "attempt": key[1],
+                               "start": doc["time"], "samples": 0, "status": "interrupted"}
+            out.append(open_lines[key])
+        elif name == "samples":
+            entry = open_lines.get((doc["line_id"], doc.get("attempt", 1)))
+            if entry is not None:
+                entry["samples"] += len(doc["index"])
+        elif name == "line_end":
+            entry = open_lines.get((doc["line_id"], doc.get("attempt", 1)))
+            if entry is not None:
+                entry["duration"] = doc["time"] - entry["start"]
+                entry["status"] = "committed"
+    return out
+
+
+def write_run_report(store: RunStore, built: Rebuilt, out_dir: str | Path) -> dict[str, Path]:
+    """Reconstruction outputs plus the run report (report.html) in ``out_dir``."""
+    from reconstruct.outputs import write_json, write_outputs
+
+    out = Path(out_dir)
+    files = write_outputs(built.result, out)
+    info = built.info
+    plan = ScanPlan.from_dict(info["plan"], "stored plan") if info.get("plan") else None
+    if plan is not None and built.design is not None:
+        from acquisition.plan_plot import plot_plan
+
+        files["plan_png"] = out / "plan.png"
+        plot_plan(plan, built.design, files["plan_png"])
+    timings = line_timings(store, built.run_id)
+    files["run"] = out / "run.json"
+    write_json(files["run"], {"run": {k: v for k, v in info.items() if k != "plan"},
+                              "timings": timings})
+    files["report"] = out / "report.html"
+    files["report"].write_text(_html(built, plan, timings, files))
+    return files
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>"
+                   for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _when(t: float | None) -> str:
+    if t is None:
+        return "—"
+    return datetime.datetime.fromtimestamp(t, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def _html(built: Rebuilt, plan: ScanPlan | None, timings: list[dict[str, Any]],
+          files: dict[str, Path]) -> str:
+    info, result = built.info, built.result
+    summary = result.summary
+    sessions = [[s["session"], _when(s["started"]), _when(s["stopped"]), s["exit_status"] or
+                 "running", s["reason"] or "", s["instrument"].get("model", ""),
+                 s["instrument"].get("firmware", "")] for s in info["sessions"]]
+    committed = [t for t in timings if t["status"] == "committed"]
+    total = sum(t.get("duration", 0.0) for t in timings)
+    timing_rows = [[t["line_id"], t["attempt"], t["status"], t["samples"],
+                    f"{t['duration']:.2f}" if "duration" in t else "—"] for t in timings]
+    faults = [[f["line_id"] if f["line_id"] is not None else "—", f["kind"], f["command"],
+               f["detail"], f["action"]] for f in info["faults"]]
+    design = built.design
+    plan_rows = []
+    if plan is not None:
+        measure = [ln for ln in plan.lines if ln.role == "measure"]
+        plan_rows = [["kind", plan.kind], ["member, flank", f"{plan.member}, {plan.flank}"],
+                     ["measure lines", f"{len(measure)} × {len(measure[0]) if measure else 0}"],
+                     ["validation lines", str(len(plan.lines) - len(measure))],
+                     ["probe radius", f"{plan.probe_radius:g} mm"], ["teeth", str(plan.teeth)]]
+    design_rows = [["design", design.name if design else "(not available)"],
+                   ["design hash", info["design_hash"][:16] or "—"]]
+    if design is not None:
+        b = design.gear.blank
+        design_rows += [["gear × pinion teeth", f"{b.teeth} × {design.pinion.blank.teeth}"],
+                        ["offset", f"{design.offset:g} mm"],
+                        ["gear method", b.method]]
+    form = [[k.replace("_", " "), f"{v:.3f}"] for k, v in summary["form_terms_um"].items()]
+    images = {k: files[k].name for k in ("plan_png", "deviation_png", "segmentation_png",
+                                         "errors_png") if k in files}
+
+    def img(key: str) -> str:
+        return f'<p><img src="{images[key]}" alt="{key}"></p>' if key in images else ""
+
+    links = "".join(f'<li><a href="{html.escape(p.name)}">{html.escape(p.name)}</a></li>'
+                    for k, p in files.items() if k != "report")
+    part = info.get("part") or {}
+    return f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>toothscan report {html.escape(built.run_id)}</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; max-width: 1200px; }}
+table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
+td, th {{ padding: 3px 10px; border: 1px solid #bbb; text-align: left; }}
+th {{ background: #eee; }} img {{ max-width: 100%; }}
+</style></head><body>
+<h1>Digital real tooth surface — run {html.escape(built.run_id)}</h1>
+<p>Part {html.escape(str(part.get("serial", "—")))}, operator
+{html.escape(info.get("operator") or "—")}, tooth {built.tooth}, {html.escape(built.flank)}
+flank; status <b>{html.escape(info["status"])}</b>.
+{len(committed)} lines committed, {result.scan.n_lines} used to build the model,
+{len(built.validation)} validation lines; {len(result.scan.centres)} points.</p>
+<h2>Design and plan</h2>
+{_table(["", ""], design_rows + plan_rows)}
+{img("plan_png")}
+<h2>Comparison (the papers' Table 4)</h2>
+<p>Baseline: area-weighted interpolation on the measured mesh. Errors at the validation
+lines. Δe = | |p| − |p′| | is the papers' measure and depends on the origin; the normal error
+is the distance from each validation point to the model. Last column: the papers' figures
+after 5000 km (area-weighted / theirs).</p>
+{_table(["", "baseline", "toothscan", "papers 5000 km"], comparison_rows(summary))}
+<h2>Deviation topography against nominal</h2>
+<p>Signed normal deviation, µm (material beyond nominal &gt; 0), over face × profile; split
+into the five form terms and the residual (wear, pits, noise).</p>
+{img("deviation_png")}
+{_table(["form term", "µm"], form)}
+<h2>Wear segmentation</h2>
+<p>Method {html.escape(result.segmentation.method)}: wear area ratio
+<b>{100 * result.segmentation.area_ratio:.1f} %</b> of the measured flank.</p>
+{img("segmentation_png")}
+<h2>Errors at the validation lines</h2>
+{img("errors_png") or "<p>No validation lines in this run.</p>"}
+<h2>Run</h2>
+{_table(["session", "started", "stopped", "exit status", "reason", "instrument", "firmware"],
+        sessions)}
+<h3>Faults ({len(faults)})</h3>
+{_table(["line", "kind", "command", "detail", "action"], faults) if faults else "<p>None.</p>"}
+<h3>Line timings (total {total:.1f} s)</h3>
+{_table(["line", "attempt", "status", "samples", "duration / s"], timing_rows)}
+<h2>Files</h2><ul>{links}</ul>
+<p><small>Written by toothscan {_when(datetime.datetime.now(datetime.UTC).timestamp())}.
+</small></p>
+</body></html>
+"""

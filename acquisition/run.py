@@ -1,0 +1,72 @@
+"""Running a plan with every sink attached: the Python API behind ``toothscan scan``/``resume``."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Iterable
+from contextlib import ExitStack, nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquisition.documents import Subscriber
+from acquisition.engine import RunEngine, RunResult
+from acquisition.interrupt import ctrl_c_stops
+from acquisition.jsonl import JsonlWriter
+from acquisition.progress import ProgressDisplay
+from acquisition.store import ResumeState, RunStore
+from drivers.instrument import Instrument
+from geometry.errors import BadInput
+from geometry.plan import ScanPlan
+
+
+def run_scan(
+    plan: ScanPlan,
+    instrument: Instrument,
+    store: RunStore,
+    *,
+    subscribers: Iterable[Subscriber] = (),
+    jsonl: str | Path | None = None,
+    progress: bool = True,
+    operator: str = "",
+    part: dict[str, Any] | None = None,
+    run_id: str | None = None,
+    resume: ResumeState | None = None,
+    **engine_options: Any,
+) -> RunResult:
+    """Run ``plan`` into ``store`` (and a JSONL file, the progress display and ``subscribers``,
+    e.g. ``reconstruct.live``, which are detached if they raise); in the main thread Ctrl-C
+    stops after the line, twice aborts."""
+    with ExitStack() as stack:
+        sinks: list[Subscriber] = [store]
+        if jsonl is not None:
+            sinks.append(stack.enter_context(JsonlWriter(jsonl, append=resume is not None)))
+        observers = list(subscribers)
+        if progress:
+            observers.append(ProgressDisplay(done_lines=len(resume.done) if resume else 0))
+        engine = RunEngine(instrument, sinks, observers=observers, **engine_options)
+        main = threading.current_thread() is threading.main_thread()
+        with ctrl_c_stops(engine) if main else nullcontext():
+            return engine.run(plan, run_id=run_id, operator=operator, part=part, resume=resume)
+
+
+def select_tooth(plan: ScanPlan, tooth: int) -> ScanPlan:
+    """The lines of ``plan`` for one tooth; a plan of tooth 0 only is rotated to that tooth."""
+    teeth = plan.gear_pair.gear_teeth if plan.member == "gear" else plan.gear_pair.pinion_teeth
+    if not 0 <= tooth < teeth:
+        raise BadInput(f"--tooth {tooth}: the {plan.member} has teeth 0..{teeth - 1}")
+    lines = [line for line in plan.lines if line.tooth == tooth]
+    if not lines:
+        if any(line.tooth != 0 for line in plan.lines):
+            have = sorted({line.tooth for line in plan.lines})
+            raise BadInput(f"--tooth {tooth}: the plan has lines for teeth {have} only")
+        angle = 2 * np.pi * tooth / teeth
+        c, s = np.cos(angle), np.sin(angle)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        lines = [dataclasses.replace(line, points=line.points @ rot.T,
+                                     normals=line.normals @ rot.T,
+                                     probe_centres=line.probe_centres @ rot.T, tooth=tooth)
+                 for line in plan.lines]
+    return dataclasses.replace(plan, lines=lines, teeth=[tooth])

@@ -1,0 +1,121 @@
+"""Reconstruction accuracy on the simulator (SPEC 4.7): baseline vs toothscan.
+
+The 6 x 37 hypoid gear (examples/hypoid-6x37.toml), convex flank of tooth 0, simulator
+scenarios mild / severe / pitted (seed 1, noise sigma 0.3 µm per coordinate, ball radius
+1 mm). A 33-line contact-line plan (31 points per line): the 17 even lines build the model,
+4 odd lines (9, 13, 19, 23, through the worn band) are validation lines, measured and never
+used to build. For each method: mean / max Δe = | |p| - |p'| | and the normal distance from
+the validation point to the model (µm), the error against the true flank at the validation
+feet, and the segmentation's IoU against the simulator's wear labels (triangles whose
+vertices' mean true wear depth exceeds 1 µm).
+
+Goals: toothscan beats the baseline in every scenario; severe: max normal error at the
+validation lines <= 2 µm, mean <= 0.7 µm (the papers: Δe 3.57 µm max, 2.42 µm mean).
+
+Run: ``.venv/bin/python benchmarks/bench_reconstruct_accuracy.py``; writes
+benchmarks/out/reconstruct_accuracy.md.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(ROOT))
+from _table import write_table  # noqa: E402
+
+from geometry.design import load_design  # noqa: E402
+from geometry.flank import nominal_flank  # noqa: E402
+from geometry.planning import contact_line_plan  # noqa: E402
+from reconstruct.pipeline import Options, reconstruct  # noqa: E402
+from reconstruct.scan import Scan  # noqa: E402
+from simulator.instrument import SimInstrument, Timing  # noqa: E402
+
+DESIGN = ROOT / "examples" / "hypoid-6x37.toml"
+SIDE = "convex"
+RADIUS = 1.0
+BUILD = list(range(0, 33, 2))
+VALIDATION = [9, 13, 19, 23]
+FORM = [("pressure", "pressure_angle"), ("spiral", "spiral_angle"),
+        ("profile_crowning", "profile_crowning"),
+        ("lengthwise_crowning", "lengthwise_crowning"), ("twist", "twist")]
+VARIANTS = {
+    "toothscan": Options(),
+    "toothscan, papers' segmentation": Options(segmentation="papers"),
+    "toothscan, papers' chord parameters": Options(parametrization="chord"),
+}
+
+
+def scan_lines(sim: SimInstrument, lines: list) -> Scan:
+    """Scan plan lines on the simulator into a Scan (probe centres, nominal normals)."""
+    cen, ids, idx, nrm = [], [], [], []
+    for ln in lines:
+        samples = list(sim.scan_line(ln.id, ln.probe_centres, ln.normals))
+        j = np.array([s[1] for s in samples])
+        cen.append(np.array([s[2] for s in samples]))
+        ids.append(np.full(len(j), ln.id))
+        idx.append(j)
+        nrm.append(ln.normals[j])
+    return Scan.from_arrays(np.concatenate(cen), np.concatenate(ids), np.concatenate(idx),
+                            np.concatenate(nrm), source="simulator", min_lines=1)
+
+
+def main() -> None:
+    design = load_design(DESIGN)
+    plan = contact_line_plan(design, SIDE, lines=33, points=31, probe_radius=RADIUS)
+    flank = nominal_flank(design, "gear", SIDE)
+    rows, form_rows = [], []
+    fmt = "{:.2f}".format
+    for scenario in ("mild", "severe", "pitted"):
+        sim = SimInstrument(design, scenario, seed=1, noise_um=0.3, probe_radius=RADIUS,
+                            timing=Timing(accel=None))
+        sim.home()
+        build = scan_lines(sim, [plan.lines[i] for i in BUILD])
+        val = scan_lines(sim, [plan.lines[i] for i in VALIDATION])
+
+        def truth(points: np.ndarray, sim: SimInstrument = sim) -> np.ndarray:
+            _, _, f, p, d = flank.project(points)
+            return d - sim.truth.deviation(f, p, SIDE)
+
+        first = True
+        for name, opts in VARIANTS.items():
+            res = reconstruct(build, RADIUS, flank, val, truth, opts)
+            dev, faces = res.deviation, res.comp.faces
+            depth = sim.truth.depth(dev.face, dev.profile, SIDE)[faces].mean(axis=1)
+            worn = depth < -1e-3
+            wear = res.segmentation.wear
+            iou = (worn & wear).sum() / max((worn | wear).sum(), 1)
+            methods = [("baseline (area-weighted)", res.summary["baseline"], "")] if first \
+                else []
+            methods.append((name, res.summary["toothscan"], f"{iou:.2f}"))
+            if first:
+                true = sim.truth.flanks[SIDE].deviation.form
+                got = res.summary["form_terms_um"]
+                form_rows.append([scenario] + [
+                    f"{1e3 * getattr(true, t):.2f} / {got[k]:.2f}" for t, k in FORM])
+            first = False
+            for label, s, iou_txt in methods:
+                rows.append([scenario, label, str(s["points"]), str(s["meshes"]),
+                             f"{s['time_s']:.3f}", f"{100 * s['area_ratio']:.1f}",
+                             fmt(s["mean_de_um"]), fmt(s["max_de_um"]),
+                             fmt(s["mean_normal_um"]), fmt(s["max_normal_um"]),
+                             fmt(s["mean_true_um"]), fmt(s["max_true_um"]),
+                             fmt(s["mean_true_dense_um"]), fmt(s["max_true_dense_um"]),
+                             iou_txt])
+                print(rows[-1], flush=True)
+    write_table("reconstruct_accuracy",
+                "Reconstruction accuracy at the validation lines (µm), simulator, sigma 0.3 µm",
+                ["scenario", "method", "points", "meshes", "time s", "area %", "mean Δe",
+                 "max Δe", "mean normal", "max normal", "mean true", "max true",
+                 "mean true (dense)", "max true (dense)", "IoU"], rows)
+    write_table("reconstruct_form_terms",
+                "Form terms, µm at the flank edge: simulator truth / toothscan",
+                ["scenario"] + [k for _, k in FORM], form_rows)
+
+
+if __name__ == "__main__":
+    main()

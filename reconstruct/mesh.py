@@ -1,0 +1,271 @@
+"""Triangulation between adjacent scan lines, inertia vertex normals, closest points on a mesh.
+
+All coordinates in mm. Triangles are oriented so that their normal is (along profile) x
+(along face), i.e. u x v of the model; callers flip the orientation to match the nominal
+normal where it is known.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+BAND = 5  # half-width of the dynamic-programming band around the index diagonal
+TIE = 1e-2  # rad: paths whose angle sums are closer than this are equal; A first is kept
+
+
+def _min_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Smallest interior angle (rad) of triangles (a, b, c), arrays (..., 3).
+
+    The smallest angle faces the shortest side: law of cosines on the squared side lengths.
+    """
+    def sq(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        d = u - v
+        return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+
+    x, y, z = sq(b, c), sq(c, a), sq(a, b)
+    lo = np.minimum(np.minimum(x, y), z)
+    hi = np.maximum(np.maximum(x, y), z)
+    mid = x + y + z - lo - hi
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = (mid + hi - lo) / (2.0 * np.sqrt(mid * hi))
+    return np.nan_to_num(np.arccos(np.clip(cos, -1.0, 1.0)), nan=0.0)
+
+
+def triangulate_lines(
+    points: np.ndarray, offsets: np.ndarray, band: int = BAND, tie: float = TIE
+) -> np.ndarray:
+    """Stitch every pair of adjacent lines into a strip of triangles (F, 3) int64.
+
+    Line k is ``points[offsets[k]:offsets[k+1]]`` ordered root to tip. Each strip starts with
+    the two first points and ends with the two last; each step advances one line by one
+    point. The path is chosen by dynamic programming to maximize the sum over the strip of
+    each triangle's smallest interior angle (3D): the max-min angle criterion applied to
+    every step at once (a bottleneck objective alone leaves all but the worst triangle free,
+    and slanted dense lines then get slivers). The path stays in a band around the index
+    diagonal, widened by ``band`` steps plus the largest index shift between a point and its
+    nearest neighbour on the next line (slanted lines). Near-ties (within ``tie`` rad) keep
+    the same diagonal direction, so a regular grid gets a regular triangulation whose vertex
+    fans are centrally symmetric (which makes the inertia normals second-order accurate).
+    Every point is a vertex; a strip of m and n points has m + n - 2 triangles. All strips
+    are solved at once (vectorized).
+    """
+    offsets = np.asarray(offsets, dtype=np.int64)
+    m = np.diff(offsets)[:-1]
+    n = np.diff(offsets)[1:]
+    oa, ob = offsets[:-2], offsets[1:-1]
+    n_strips = len(m)
+    steps = m + n - 2
+    kmax = int(steps.max())
+    shift = _alignment_shift(points, offsets)
+    w = 2 * (band + int(np.abs(shift).max())) + 1 + int(np.abs(m - n).max())
+    ks = np.arange(kmax + 1)
+    kk = np.minimum(ks[None, :], steps[:, None])
+    lo = np.rint(kk * (m - 1)[:, None] / steps[:, None]).astype(np.int64) - w // 2
+    wi = np.arange(w)
+    neg = -np.inf
+    val = np.full((n_strips, w), neg)
+    i0 = lo[:, 0:1] + wi
+    val[i0 == 0] = 0.0
+    choice = np.zeros((n_strips, kmax + 1, w), dtype=bool)
+    rows = np.arange(n_strips)[:, None]
+    for k in range(1, kmax + 1):
+        i = lo[:, k:k + 1] + wi
+        j = k - i
+        active = (k <= steps)[:, None]
+        ok = (i >= 0) & (i < m[:, None]) & (j >= 0) & (j < n[:, None])
+        # A step: from (i-1, j), triangle (A[i-1], A[i], B[j])
+        wa = i - 1 - lo[:, k - 1:k]
+        va = np.where((wa >= 0) & (wa < w) & (i >= 1), val[rows, np.clip(wa, 0, w - 1)], neg)
+        ia = oa[:, None] + np.clip(i, 0, m[:, None] - 1)
+        ia1 = oa[:, None] + np.clip(i - 1, 0, m[:, None] - 1)
+        jb = ob[:, None] + np.clip(j, 0, n[:, None] - 1)
+        ang_a = _min_angle(points[ia1], points[ia], points[jb])
+        # B step: from (i, j-1), triangle (A[i], B[j], B[j-1])
+        wb = i - lo[:, k - 1:k]
+        vb = np.where((wb >= 0) & (wb < w) & (j >= 1), val[rows, np.clip(wb, 0, w - 1)], neg)
+        jb1 = ob[:, None] + np.clip(j - 1, 0, n[:, None] - 1)
+        ang_b = _min_angle(points[ia], points[jb], points[jb1])
+        ca = va + ang_a
+        cb = vb + ang_b
+        new = np.where(ok, np.where(ca >= cb - tie, ca, cb), neg)
+        choice[:, k] = ca >= cb - tie
+        val = np.where(active, new, val)
+    # backtrack every strip from its end (m-1, n-1)
+    tri = np.zeros((n_strips, kmax, 3), dtype=np.int64)
+    i = m - 1
+    for k in range(kmax, 0, -1):
+        act = k <= steps
+        j = k - i
+        wcur = np.clip(i - lo[:, k], 0, w - 1)
+        by_a = choice[np.arange(n_strips), k, wcur]
+        ia, jb = oa + i, ob + j
+        t_a = np.stack([ia - 1, ia, jb], axis=1)
+        t_b = np.stack([ia, jb, jb - 1], axis=1)
+        tri[act, k - 1] = np.where(by_a[:, None], t_a, t_b)[act]
+        i = np.where(act & by_a, i - 1, i)
+    keep = np.arange(kmax)[None, :] < steps[:, None]
+    # both step triangles, (A[i-1], A[i], B[j]) and (A[i], B[j], B[j-1]), are oriented u x v
+    faces = tri[keep]
+    return faces
+
+
+def _alignment_shift(points: np.ndarray, offsets: np.ndarray, samples: int = 16) -> np.ndarray:
+    """Per strip, the median index shift from points of a line to their nearest neighbours on
+    the next line, relative to the index diagonal (0 for aligned lines)."""
+    out = np.zeros(len(offsets) - 2, dtype=np.int64)
+    for s in range(len(out)):
+        a = points[offsets[s]:offsets[s + 1]]
+        b = points[offsets[s + 1]:offsets[s + 2]]
+        i = np.unique(np.linspace(0, len(a) - 1, samples).astype(int))
+        _, j = cKDTree(b).query(a[i])
+        out[s] = int(np.median(j - i * (len(b) - 1) / (len(a) - 1)))
+    return out
+
+
+def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Unit face normals (F, 3), areas (F,) mm^2 and centroids (F, 3) mm."""
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    cr = np.cross(b - a, c - a)
+    dbl = np.linalg.norm(cr, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normals = np.where(dbl[:, None] > 0, cr / dbl[:, None], 0.0)
+    return normals, 0.5 * dbl, (a + b + c) / 3.0
+
+
+def inertia_normals(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    orient: np.ndarray | None = None,
+    exact: bool = False,
+) -> np.ndarray:
+    """Vertex normals by the moment of inertia (SPEC 4.3), unit (N, 3).
+
+    M = sum_i S_i (C_i - p)(C_i - p)^T over the triangles incident to p; the normal is the
+    eigenvector of the smallest eigenvalue. ``exact`` uses each triangle's exact second
+    moment about p instead of a point mass at its centroid. Oriented like ``orient`` (N, 3)
+    when given, else like the area-weighted face normal.
+    """
+    nrm, area, cen = face_geometry(vertices, faces)
+    nv = len(vertices)
+    m = np.zeros((nv, 6))
+    iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+    corners = vertices[faces]
+    for corner in range(3):
+        p = corners[:, corner]
+        if exact:
+            rel = corners - p[:, None, :]
+            s = rel.sum(axis=1)
+            flat = [(rel[:, :, a] * rel[:, :, b]).sum(axis=1) + s[:, a] * s[:, b]
+                    for a, b in zip(*iu, strict=True)]
+            mass = area / 12.0
+        else:
+            d = cen - p
+            flat = [d[:, a] * d[:, b] for a, b in zip(*iu, strict=True)]
+            mass = area
+        for q in range(6):
+            m[:, q] += np.bincount(faces[:, corner], weights=flat[q] * mass, minlength=nv)
+    full = m[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(nv, 3, 3)
+    # scale each matrix so eigh is well conditioned for any mesh size
+    scale = np.maximum(full[:, [0, 1, 2], [0, 1, 2]].sum(axis=1), 1e-300)
+    _, vec = np.linalg.eigh(full / scale[:, None, None])
+    normals = vec[:, :, 0]
+    if orient is None:
+        orient = np.zeros((nv, 3))
+        for corner in range(3):
+            for q in range(3):
+                orient[:, q] += np.bincount(faces[:, corner], weights=nrm[:, q] * area,
+                                            minlength=nv)
+    sign = np.where(np.einsum("ij,ij->i", normals, orient) < 0, -1.0, 1.0)
+    return normals * sign[:, None]
+
+
+def to_trimesh(vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:
+    """A trimesh that keeps every vertex and its order (``process=False``)."""
+    return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+
+
+def face_neighbours(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Edge-adjacent faces (F, 3), -1 where an edge is on the boundary."""
+    mesh = trimesh.Trimesh(vertices=np.zeros((n_vertices, 3)), faces=faces, process=False)
+    adj = mesh.face_adjacency
+    nb = np.full((len(faces), 3), -1, dtype=np.int64)
+    both = np.concatenate([adj, adj[:, ::-1]])
+    order = np.argsort(both[:, 0], kind="stable")
+    f, g = both[order, 0], both[order, 1]
+    start = np.searchsorted(f, f, side="left")
+    slot = np.arange(len(f)) - start
+    nb[f, slot] = g
+    return nb
+
+
+def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Closest points on triangles (a, b, c) to p, with barycentric weights (vectorized)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        den = va + vb + vc
+        v = vb / den
+        w = vc / den
+        bary = np.stack([1 - v - w, v, w], axis=1)
+        t_ab = np.clip(d1 / (d1 - d3), 0, 1)
+        t_ac = np.clip(d2 / (d2 - d6), 0, 1)
+        t_bc = np.clip((d4 - d3) / ((d4 - d3) + (d5 - d6)), 0, 1)
+    cases = [
+        ((d1 <= 0) & (d2 <= 0), [1, 0, 0]),
+        ((d3 >= 0) & (d4 <= d3), [0, 1, 0]),
+        ((d6 >= 0) & (d5 <= d6), [0, 0, 1]),
+    ]
+    edge_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    edge_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    edge_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    bary = np.where(edge_bc[:, None], np.stack([0 * t_bc, 1 - t_bc, t_bc], 1), bary)
+    bary = np.where(edge_ac[:, None], np.stack([1 - t_ac, 0 * t_ac, t_ac], 1), bary)
+    bary = np.where(edge_ab[:, None], np.stack([1 - t_ab, t_ab, 0 * t_ab], 1), bary)
+    for mask, val in reversed(cases):
+        bary = np.where(mask[:, None], np.asarray(val, dtype=float), bary)
+    bary = np.nan_to_num(bary, nan=1.0 / 3.0)
+    q = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:3] * c
+    return q, bary
+
+
+def closest_points_on_mesh(
+    vertices: np.ndarray, faces: np.ndarray, query: np.ndarray, k: int = 24
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Closest points (Q, 3) on the mesh to ``query``, distances, face index, barycentrics.
+
+    Candidates are the faces owning the ``k`` nearest of thirteen samples per face
+    (vertices, centroid, edge midpoints and quarter points), so long slivers between lines of
+    unequal length are found too. This is the area-weighted (barycentric)
+    interpolation of the baseline.
+    """
+    query = np.atleast_2d(query)
+    w = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, 1, 0], [0, 1, 1], [1, 0, 1],
+                  [3, 1, 0], [0, 3, 1], [1, 0, 3], [1, 3, 0], [0, 1, 3], [3, 0, 1]], float)
+    w /= w.sum(axis=1, keepdims=True)
+    samples = np.einsum("sk,fkd->fsd", w, vertices[faces]).reshape(-1, 3)
+    owner = np.repeat(np.arange(len(faces)), len(w))
+    _, near = cKDTree(samples).query(query, k=min(k, len(samples)))
+    cand = np.sort(owner[near.reshape(len(query), -1)], axis=1)
+    qi = np.repeat(np.arange(len(query)), cand.shape[1])
+    ci = cand.reshape(-1)
+    keep = np.r_[True, (ci[1:] != ci[:-1]) | (qi[1:] != qi[:-1])]
+    qi, ci = qi[keep], ci[keep]
+    tri = faces[ci]
+    q, bary = _closest_on_triangles(query[qi], vertices[tri[:, 0]], vertices[tri[:, 1]],
+                                    vertices[tri[:, 2]])
+    d = np.linalg.norm(q - query[qi], axis=1)
+    order = np.lexsort((d, qi))
+    first = order[np.r_[True, qi[order][1:] != qi[order][:-1]]]
+    return q[first], d[first], ci[first], bary[first]

@@ -1,0 +1,464 @@
+"""The reconstruction pipeline of SPEC 4: probe centres in, digital real tooth surface out.
+
+Steps: probe compensation (4.1), triangulation (4.2), inertia normals (4.3), deviation
+surface and segmentation (4.4, 4.8), bicubic NURBS with capped Farin fairing and the revised
+local interpolation in the wear regions (4.5, 4.6), the area-weighted baseline and the error
+metrics (4.7). mm and rad inside; the summaries report µm.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from geometry.errors import BadInput
+from reconstruct.deviations import (
+    FORM_TERMS,
+    DeviationSurface,
+    Flank,
+    against_best_fit,
+    against_nominal,
+    form_basis,
+    robust_fit,
+    split_form,
+)
+from reconstruct.mesh import (
+    closest_points_on_mesh,
+    face_geometry,
+    inertia_normals,
+    triangulate_lines,
+)
+from reconstruct.nurbs import (
+    NurbsSurface,
+    averaged_knots,
+    chord_parameters,
+    fair_surface,
+    fit_grid,
+    fit_scattered,
+    grid_parameters,
+    local_interpolation,
+)
+from reconstruct.scan import Scan
+from reconstruct.segment import Segmentation, noise_sigma, segment_improved, segment_papers
+
+UM = 1e3  # µm per mm
+ERROR_KEYS = ("mean_de_um", "max_de_um", "mean_normal_um", "max_normal_um")
+MAX_TILT = 0.01  # rad: largest refinement of a nominal normal by the mesh normal
+NOMINAL_MAX_CTRL = 64  # initial net per direction of the nominal-parameter fit
+PRIOR_RIDGE = 1e-2  # smoothness of the deviation from the nominal prior (relative)
+
+
+@dataclass
+class Options:
+    """Choices of the pipeline. Lengths in mm.
+
+    segmentation: "auto" (improved), "improved" or "papers". tolerance: local-interpolation
+    tolerance (default max(3 sigma, 0.1 µm)). fair_cap: fairing cap in noise sigmas.
+    max_ctrl: control points per direction at most (larger scans are approximated).
+    flip: without nominal normals, the material lies on the (root to tip) x (toe to heel)
+    side (a concave gear flank). parametrization: "auto" (nominal where the nominal flank
+    is known, else chord), "chord" (the papers) or "nominal" (needs the nominal flank).
+    """
+
+    segmentation: str = "auto"
+    tolerance: float | None = None
+    fair_cap: float = 3.0
+    max_ctrl: int = 200
+    densify: bool = True
+    flip: bool = False
+    parametrization: str = "auto"
+    papers_angle: float | None = None
+
+
+@dataclass
+class Compensated:
+    """Surface points (N, 3), inertia normals (N, 3), triangles (F, 3) of a scan."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    nominal_normals: np.ndarray | None
+
+
+@dataclass
+class Result:
+    """Everything the pipeline made; ``summary`` is what summary.json holds."""
+
+    scan: Scan
+    probe_radius: float
+    comp: Compensated
+    uv: np.ndarray
+    deviation: DeviationSurface
+    form_terms: dict[str, float]
+    form: np.ndarray
+    segmentation: Segmentation
+    model: NurbsSurface
+    summary: dict[str, Any]
+    validation: dict[str, Any] = field(default_factory=dict)
+    dense_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+
+def nominal_normals(scan: Scan, flank: Flank | None) -> np.ndarray | None:
+    """Nominal unit normals at the probe centres: from the scan, else from the flank."""
+    if scan.normals is not None:
+        return scan.normals
+    if flank is not None:
+        return np.asarray(flank.project(scan.centres)[1], float)
+    return None
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def compensate(scan: Scan, probe_radius: float, normals: np.ndarray | None,
+               flank: Flank | None = None, flip: bool = False,
+               reference: tuple[np.ndarray, np.ndarray] | None = None) -> Compensated:
+    """Probe compensation p = c - r n (SPEC 4.1): nominal normal first, then refined once
+    with the inertia normal of the measured mesh.
+
+    The inertia normal of a vertex whose fan is not centrally symmetric (mesh boundary,
+    irregular strips) is biased to first order in spacing / curvature radius; the bias is
+    measured on a smooth reference with the same connectivity (the nominal flank: the feet
+    of the probe centres, ``reference`` = (points, normals) if already projected; else a
+    robust best-fit surface) and subtracted, so the refinement keeps only what the
+    measurement adds (wear slopes). Without nominal normals the first estimate is the
+    best-fit normal of the probe-centre surface, taken out of the material along
+    (root to tip) x (toe to heel) (a convex gear flank), or the opposite with ``flip``.
+    The refinement turns a normal by at most 0.01 rad and by at most a quarter of the point
+    spacing over the radius (dense noisy scans have noisy mesh normals; wear slopes are
+    millirad, and a tilt δ moves the surface point by r·δ²/2 along the normal).
+    Raises BadInput when the radius folds the surface (more than 0.1 % of the triangles
+    turn over; single noisy slivers do not count).
+    """
+    r = float(probe_radius)
+    if not np.isfinite(r) or r < 0:
+        raise BadInput(f"probe radius {probe_radius!r} mm: must be a finite number >= 0")
+    c = scan.centres
+    faces = triangulate_lines(c, scan.offsets)
+    fn_c, _, _ = face_geometry(c, faces)
+    if normals is None:
+        uv_c = parameters(scan, c)
+        n0 = robust_fit(c, uv_c).normals(uv_c)
+        n0 *= np.where(np.einsum("ij,ij->i", n0, inertia_normals(c, faces)) < 0,
+                       -1.0, 1.0)[:, None] * (-1.0 if flip else 1.0)
+    else:
+        n0 = normals
+        if np.mean(np.einsum("ij,ij->i", fn_c, n0[faces[:, 0]])) < 0:
+            faces = faces[:, [0, 2, 1]]
+            fn_c = -fn_c
+    p0 = c - r * n0
+    uv = parameters(scan, p0)
+    if flank is not None:
+        ref_p, ref_n = reference if reference is not None else (
+            np.asarray(a, float) for a in flank.project(c)[:2])
+    else:
+        ref = robust_fit(p0, uv)
+        ref_p, ref_n = ref.points(uv), ref.normals(uv)
+        ref_n *= np.where(np.einsum("ij,ij->i", ref_n, n0) < 0, -1.0, 1.0)[:, None]
+    bias = inertia_normals(ref_p, faces, orient=ref_n, exact=True) - ref_n
+    h = float(np.median(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+    max_tilt = min(MAX_TILT, 0.25 * h / r) if r > 0 else MAX_TILT
+    n1 = _limit_tilt(n0, _unit(inertia_normals(p0, faces, orient=n0, exact=True) - bias),
+                     max_tilt)
+    p1 = c - r * n1
+    fn_p, _, _ = face_geometry(p1, faces)
+    folded = np.einsum("ij,ij->i", fn_p, fn_c) <= 0
+    if folded.sum() > max(3, 1e-3 * len(faces)):
+        f = int(np.argmax(folded))
+        v = int(faces[f, 0])
+        raise BadInput(f"{scan.where(v)}: probe radius {r:g} mm does not fit the data "
+                       "(compensation folds the surface here; radius larger than the "
+                       "flank's radius of curvature?)")
+    final = _limit_tilt(n0, _unit(inertia_normals(p1, faces, orient=n0, exact=True) - bias),
+                        MAX_TILT)
+    return Compensated(p1, final, faces, normals)
+
+
+def _limit_tilt(n0: np.ndarray, n1: np.ndarray, max_tilt: float) -> np.ndarray:
+    """n1 turned back towards n0 where it tilts more than ``max_tilt`` rad from it."""
+    cos = np.clip(np.einsum("ij,ij->i", n0, n1), -1.0, 1.0)
+    tilt = np.arccos(cos)
+    perp = n1 - cos[:, None] * n0
+    norm = np.linalg.norm(perp, axis=1, keepdims=True)
+    perp = np.divide(perp, norm, out=np.zeros_like(perp), where=norm > 0)
+    t = np.minimum(tilt, max_tilt)[:, None]
+    return np.cos(t) * n0 + np.sin(t) * perp
+
+
+def check_radius_against_flank(scan: Scan, probe_radius: float, flank: Flank
+                               ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """The probe centres must lie about one radius outside the nominal flank. Returns the
+    nominal normals at the centres (the scan's where given) and the nominal feet and normals
+    of the centres."""
+    foot, normals, _, _, dist = (np.asarray(a, float) for a in flank.project(scan.centres))
+    off = float(np.median(dist))
+    if abs(off - probe_radius) > max(0.25 * probe_radius, 0.05):
+        raise BadInput(f"{scan.source}: probe radius {probe_radius:g} mm does not fit the data "
+                       f"(the probe centres lie {off:.4g} mm from the nominal flank)")
+    return (scan.normals if scan.normals is not None else normals), (foot, normals)
+
+
+def parameters(scan: Scan, points: np.ndarray) -> np.ndarray:
+    """(u, v) of every point: chord length along lines (u) and across lines (v), averaged
+    across lines (for lines of unequal length, u is the point's own chord parameter)."""
+    if scan.is_grid:
+        q = points.reshape(scan.n_lines, -1, 3)
+        u, v = grid_parameters(q)
+        return np.stack([np.tile(u, scan.n_lines), np.repeat(v, q.shape[1])], axis=1)
+    line = scan.line_of_point()
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    seg[scan.offsets[1:-1] - 1] = 0.0
+    cum = np.r_[0.0, np.cumsum(seg)]
+    start = cum[scan.offsets[:-1]][line]
+    length = (cum[scan.offsets[1:] - 1] - cum[scan.offsets[:-1]])[line]
+    u = (cum - start) / length
+    m = int(np.median(scan.counts))
+    grid = np.linspace(0, 1, m)
+    res = np.stack([np.stack([np.interp(grid, u[a:b], points[a:b, k]) for k in range(3)], 1)
+                    for a, b in zip(scan.offsets[:-1], scan.offsets[1:], strict=True)])
+    v = chord_parameters(res, 0).mean(axis=1)
+    return np.stack([u, v[line]], axis=1)
+
+
+def nominal_parameters(dev: DeviationSurface, flank: Flank, terms: dict[str, float],
+                       n_prior: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """(u, v) from the nominal (profile, face) of each point, scaled to [0, 1] over the data,
+    and the prior: nominal flank plus form terms on an n_prior x n_prior grid of (u, v)."""
+    lo = np.array([dev.profile.min(), dev.face.min()])
+    hi = np.array([dev.profile.max(), dev.face.max()])
+    uv = (np.stack([dev.profile, dev.face], axis=1) - lo) / (hi - lo)
+    g = np.linspace(0.0, 1.0, n_prior)
+    gu, gv = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))
+    prof, face = lo[0] + gu * (hi[0] - lo[0]), lo[1] + gv * (hi[1] - lo[1])
+    p, n = (np.asarray(a, float).reshape(-1, 3) for a in flank.evaluate(face, prof))
+    d = form_basis(face, prof) @ np.array([terms[k] for k in FORM_TERMS])
+    return uv, (np.stack([gu, gv], axis=1), p + d[:, None] * n)
+
+
+def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
+              prior: tuple[np.ndarray, np.ndarray] | None = None) -> NurbsSurface:
+    """Bicubic surface through the points.
+
+    Chord-length parameters (the papers): global interpolation on grids, least squares
+    otherwise. With a ``prior`` (uv (K, 2), points (K, 3): the nominal flank plus its fitted
+    form terms on a grid over the parameter square) the parameters are the nominal
+    (profile, face) of the points; the surface is the prior's fit plus a least-squares
+    deviation net (about one control point per data point) whose second differences are
+    penalized, so that where few points were measured it follows the prior. Contact lines
+    end on different edges of the flank, so the index-aligned chord parametrization kinks
+    where the line ends turn a corner of the flank and its interpolant leaves the flank by
+    several µm between lines; the nominal coordinates are a smooth chart of the whole flank.
+    """
+    if prior is not None:
+        n = int(np.clip(np.sqrt(len(points)), 4, min(max_ctrl, NOMINAL_MAX_CTRL)))
+        tu = averaged_knots(np.quantile(uv[:, 0], np.linspace(0, 1, 4 * n)), n)
+        tv = averaged_knots(np.quantile(uv[:, 1], np.linspace(0, 1, 4 * n)), n)
+        base = fit_scattered(prior[0], prior[1], tu, tv, ridge=1e-9)
+        delta = fit_scattered(uv, points - base.points(uv), tu, tv, ridge=PRIOR_RIDGE)
+        return base.with_net(base.control + delta.control)
+    if scan.is_grid:
+        m = int(scan.counts[0])
+        q = points.reshape(scan.n_lines, m, 3)
+        size = (min(m, max_ctrl), min(scan.n_lines, max_ctrl))
+        return fit_grid(q, uv[:m, 0], uv[::m, 1], size)
+    nu = min(int(np.median(scan.counts)), max_ctrl)
+    nv = min(scan.n_lines, max_ctrl)
+    tu = averaged_knots(np.quantile(uv[:, 0], np.linspace(0, 1, nu)), nu)
+    tv = averaged_knots(np.unique(uv[:, 1]), nv)
+    return fit_scattered(uv, points, tu, tv)
+
+
+def segment_surface(comp: Compensated, dev: DeviationSurface, opts: Options,
+                    sigma: float) -> Segmentation:
+    """Segmentation of the measured mesh by ``opts.segmentation``. The improved variant grows
+    on the deviation from the unworn envelope (the one-sided form fit), which leaves the
+    unworn flank flat at zero and the wear as depressions."""
+    method = "improved" if opts.segmentation == "auto" else opts.segmentation
+    if method == "papers":
+        return segment_papers(comp.points, comp.faces, opts.papers_angle)
+    if method == "improved":
+        _, envelope = split_form(dev.face, dev.profile, dev.d, None, sigma)
+        return segment_improved(dev.st, dev.d - envelope, comp.faces, sigma,
+                                vertices=comp.points, quadratic=False, k_dist=3.0)
+    raise BadInput(f"segmentation method {opts.segmentation!r}: use auto, improved or papers")
+
+
+def build_surface(
+    scan: Scan,
+    probe_radius: float,
+    flank: Flank | None = None,
+    opts: Options | None = None,
+) -> Result:
+    """Run SPEC 4.1-4.6 and 4.8 on a scan (no validation metrics; see :func:`reconstruct`)."""
+    opts = opts or Options()
+    t0 = time.perf_counter()
+    normals, reference = scan.normals, None
+    if flank is not None:
+        normals, reference = check_radius_against_flank(scan, probe_radius, flank)
+    comp = compensate(scan, probe_radius, normals, flank, opts.flip, reference)
+    t_comp = time.perf_counter() - t0
+    uv = parameters(scan, comp.points)
+    orient = comp.normals if comp.nominal_normals is None else comp.nominal_normals
+    dev = (against_nominal(comp.points, flank) if flank is not None
+           else against_best_fit(comp.points, uv, orient))
+    sigma = max(noise_sigma(dev.d, scan.offsets), 1e-5)
+    seg = segment_surface(comp, dev, opts, sigma)
+    wear_v = seg.wear_vertices(comp.faces, len(comp.points))
+    terms, form = split_form(dev.face, dev.profile, dev.d, ~wear_v, sigma)
+
+    if opts.parametrization not in ("auto", "chord", "nominal"):
+        raise BadInput(f"parametrization {opts.parametrization!r}: use auto, chord or nominal")
+    nominal_uv = opts.parametrization != "chord" and flank is not None
+    prior = None
+    if nominal_uv:
+        n_prior = 2 * int(np.clip(np.sqrt(len(uv)), 4, NOMINAL_MAX_CTRL))
+        uv, prior = nominal_parameters(dev, flank, terms, n_prior)
+    model = fit_model(scan, comp.points, uv, opts.max_ctrl, prior)
+    model, fair_info = fair_surface(model, opts.fair_cap * sigma)
+    tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma, 1e-4)
+    model, li_info, dense_uv = _local(model, comp, uv, seg, wear_v, tol, opts.densify,
+                                     opts.max_ctrl)
+    model.info.update(fairing=fair_info, local_interpolation=li_info)
+    n_dense = len(dense_uv)
+    summary = {
+        "points": len(comp.points) + n_dense,
+        "meshes": len(comp.faces) + 5 * int(seg.wear.sum()),  # wear triangles split in 6
+        "area_ratio": seg.area_ratio,
+        "sigma_um": sigma * UM,
+        "tolerance_um": tol * UM,
+        "fairing": fair_info,
+        "local_interpolation": li_info,
+        "segmentation": {"method": seg.method, "area_ratio": seg.area_ratio,
+                         **{k: float(v) for k, v in seg.thresholds.items()}},
+        "form_terms_um": {k: v * UM for k, v in terms.items()},
+        "reference": dev.reference,
+        "control_net": list(model.shape),
+        "parametrization": "nominal" if nominal_uv else "chord",
+        "time_compensation_s": t_comp,
+        "time_s": time.perf_counter() - t0,
+    }
+    return Result(scan, probe_radius, comp, uv, dev, terms, form, seg, model, summary,
+                  dense_uv=dense_uv)
+
+
+def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmentation,
+           wear_v: np.ndarray, tol: float, densify: bool, max_ctrl: int):
+    """Local interpolation targets: the wear points; densified points at the centroids and
+    edge midpoints of the wear triangles (targets: the model plus the area-weighted
+    residuals of their vertices); every other
+    point held at its current model position with a small weight, so the fit stays local."""
+    faces = comp.faces
+    if not wear_v.any():
+        return model, {"iterations": 0, "max_dV_um": 0.0, "max_dw": 0.0,
+                       "max_error_um": 0.0, "within_tolerance": True}, np.zeros((0, 2))
+    current = model.points(uv)
+    uv_t = uv
+    tg = np.where(wear_v[:, None], comp.points, current)
+    nr = comp.normals
+    w = np.where(wear_v, 1.0, 0.1)
+    check = wear_v
+    dense_uv = np.zeros((0, 2))
+    if densify:
+        wf = faces[seg.wear]
+        edges = np.unique(np.sort(np.concatenate([wf[:, [0, 1]], wf[:, [1, 2]], wf[:, [2, 0]]]),
+                                  axis=1), axis=0)
+        # centroids (1/3 each) and edge midpoints (1/2 each) of the wear triangles
+        groups = [wf, edges]
+        dense_uv = np.concatenate([uv[g].mean(axis=1) for g in groups])
+        resid = np.concatenate([(comp.points - current)[g].mean(axis=1) for g in groups])
+        uv_t = np.concatenate([uv_t, dense_uv])
+        tg = np.concatenate([tg, model.points(dense_uv) + resid])
+        nr = np.concatenate([nr] + [comp.normals[g].mean(axis=1) for g in groups])
+        w = np.concatenate([w, np.full(len(dense_uv), 0.25)])
+        check = np.concatenate([check, np.zeros(len(dense_uv), dtype=bool)])
+    model, info = local_interpolation(model, uv_t, tg, nr, tol, check, w, max_ctrl=max_ctrl)
+    return model, info, dense_uv
+
+
+def compensate_validation(val: Scan, probe_radius: float, model: NurbsSurface,
+                          uv_guess: np.ndarray, flank: Flank | None) -> np.ndarray:
+    """Surface points of validation lines: c - r n with the nominal normal where known, else
+    the model normal at the foot of the probe centre (the centre surface is the offset)."""
+    n = nominal_normals(val, flank)
+    if n is None:
+        _, _, n, _ = model.closest(val.centres, uv_guess)
+    return val.centres - probe_radius * n
+
+
+def _stats(x: np.ndarray) -> tuple[float, float]:
+    x = np.abs(x) * UM
+    return float(x.mean()), float(x.max())
+
+
+def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray] | None,
+             flank: Flank | None) -> dict[str, dict[str, Any]]:
+    """Validation metrics (SPEC 4.7) for the baseline and toothscan, in µm.
+
+    Δe = | |p| - |p'| | (origin dependent), the normal distance from the validation point p'
+    to each model, and, when ``truth`` (signed distance to the true flank, mm) is given, the
+    error of each model against the true flank at the validation feet and over a dense
+    sample of the model.
+    """
+    comp, model = result.comp, result.model
+    tree = cKDTree(comp.points)
+    _, near = tree.query(val.centres)
+    pv = compensate_validation(val, result.probe_radius, model, result.uv[near], flank)
+    _, near = tree.query(pv)
+    uv_f, foot, _, dist = model.closest(pv, result.uv[near])
+    q, dq, _, _ = closest_points_on_mesh(comp.points, comp.faces, pv)
+    de_t = np.linalg.norm(foot, axis=1) - np.linalg.norm(pv, axis=1)
+    de_b = np.linalg.norm(q, axis=1) - np.linalg.norm(pv, axis=1)
+    out = {"baseline": {}, "toothscan": {}}
+    for key, de, ne in (("baseline", de_b, dq), ("toothscan", de_t, dist)):
+        m, x = _stats(de)
+        out[key].update(mean_de_um=m, max_de_um=x)
+        m, x = _stats(ne)
+        out[key].update(mean_normal_um=m, max_normal_um=x)
+    result.validation = {"points": pv, "foot_model": foot, "foot_mesh": q,
+                         "normal_model": dist, "normal_mesh": dq, "de_model": de_t,
+                         "de_mesh": de_b}
+    if truth is not None:
+        for key, pts in (("baseline", q), ("toothscan", foot)):
+            m, x = _stats(truth(pts))
+            out[key].update(mean_true_um=m, max_true_um=x)
+        f = comp.faces
+        a, b, c = comp.points[f[:, 0]], comp.points[f[:, 1]], comp.points[f[:, 2]]
+        mesh_samples = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
+        uvs = result.uv[f].mean(axis=1)
+        model_samples = model.points(np.concatenate([uvs, (result.uv[f[:, 0]]
+                                                           + result.uv[f[:, 1]]) / 2]))
+        for key, pts in (("baseline", mesh_samples), ("toothscan", model_samples)):
+            m, x = _stats(truth(pts))
+            out[key].update(mean_true_dense_um=m, max_true_dense_um=x)
+    return out
+
+
+def reconstruct(
+    scan: Scan,
+    probe_radius: float,
+    flank: Flank | None = None,
+    validation: Scan | None = None,
+    truth: Callable[[np.ndarray], np.ndarray] | None = None,
+    opts: Options | None = None,
+) -> Result:
+    """The whole pipeline with its comparison table (summary: baseline and toothscan)."""
+    result = build_surface(scan, probe_radius, flank, opts)
+    toothscan = {k: result.summary[k] for k in ("points", "meshes", "area_ratio", "time_s")}
+    baseline = {"points": len(result.comp.points), "meshes": len(result.comp.faces),
+                "area_ratio": 0.0, "time_s": result.summary["time_compensation_s"]}
+    if validation is not None:
+        metrics = evaluate(result, validation, truth, flank)
+        baseline.update(metrics["baseline"])
+        toothscan.update(metrics["toothscan"])
+    else:  # no validation lines: the error columns are unknown (null in summary.json)
+        for row in (baseline, toothscan):
+            row.update(dict.fromkeys(ERROR_KEYS))
+    result.summary = {"baseline": baseline, "toothscan": toothscan, **result.summary,
+                      "probe_radius_mm": probe_radius}
+    return result

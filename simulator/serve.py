@@ -1,0 +1,110 @@
+"""Run a simulated instrument behind real transports: serial protocol and Modbus servers.
+
+:class:`SimServers` owns the servers of one :class:`~simulator.instrument.SimInstrument` and
+releases every pty, port and thread on :meth:`SimServers.stop` (also as a context manager).
+Endpoint strings are what ``toothscan simulate`` prints: ``serial: /dev/pts/N``,
+``serial: socket://127.0.0.1:7000``, ``modbus-tcp: 127.0.0.1:5020``,
+``modbus-rtu: /dev/pts/M`` or ``modbus-rtu: socket://127.0.0.1:5021``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from geometry.errors import BadInput
+from simulator.faults import FaultConfig
+from simulator.modbus_server import ModbusInstrumentState, ModbusSimServer
+from simulator.serial_server import SerialProtocolServer
+from simulator.server_links import PtyLink, PtyPair, TcpLink, TtyLink
+
+
+def host_port(text: str, what: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``socket://HOST:PORT``) -> (host, port); port 0 picks a free one."""
+    text = text.removeprefix("socket://")
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or int(port) > 65535:
+        raise BadInput(f"{what} {text!r}: expected HOST:PORT with PORT 0..65535")
+    return host, int(port)
+
+
+class SimServers:
+    """Protocol servers for one simulated instrument (all bind 127.0.0.1 unless told)."""
+
+    def __init__(self, instrument: Any, faults: FaultConfig | None = None, baud: int = 115200,
+                 pacing: bool = True, unit: int = 1) -> None:
+        self.inst = instrument
+        self.faults = faults
+        self.baud = baud
+        self.pacing = pacing
+        self.unit = unit
+        self.endpoints: list[str] = []
+        self.serial: list[SerialProtocolServer] = []
+        self._modbus: ModbusSimServer | None = None
+        self._pairs: list[PtyPair] = []
+
+    def add_serial(self, where: str = "pty") -> str:
+        """Serial protocol on ``pty`` (a new pseudo-terminal), ``socket://HOST:PORT`` or a tty
+        path; returns the endpoint clients open."""
+        if where == "pty":
+            link: Any = PtyLink()
+        elif where.startswith("socket://"):
+            link = TcpLink(*host_port(where, "serial endpoint"))
+        elif where.startswith("/"):
+            link = TtyLink(where)
+        else:
+            raise BadInput(f"serial endpoint {where!r}: expected pty, socket://HOST:PORT or "
+                           "a tty path")
+        srv = SerialProtocolServer(self.inst, link, faults=self.faults, baud=self.baud,
+                                   pacing=self.pacing).start()
+        self.serial.append(srv)
+        self.endpoints.append(f"serial: {srv.endpoint}")
+        return srv.endpoint
+
+    @property
+    def modbus(self) -> ModbusSimServer:
+        if self._modbus is None:
+            self._modbus = ModbusSimServer(ModbusInstrumentState(self.inst, self.faults))
+        return self._modbus
+
+    def add_modbus_tcp(self, where: str = "127.0.0.1:0") -> str:
+        """Modbus TCP on HOST:PORT; returns ``HOST:PORT`` as bound."""
+        host, port = self.modbus.add_tcp(*host_port(where, "modbus-tcp endpoint"), unit=self.unit)
+        self.endpoints.append(f"modbus-tcp: {host}:{port}")
+        return f"{host}:{port}"
+
+    def add_modbus_rtu(self, where: str = "pty") -> str:
+        """Modbus RTU on ``pty``, ``socket://HOST:PORT`` or a tty path; returns what clients
+        open (a tty path or ``socket://HOST:PORT``)."""
+        if where == "pty":
+            pair = PtyPair()
+            self._pairs.append(pair)
+            self.modbus.add_rtu(pair.server_path, baud=self.baud, unit=self.unit)
+            endpoint = pair.client_path
+        elif where.startswith("socket://"):
+            host, port = host_port(where, "modbus-rtu endpoint")
+            endpoint = self.modbus.add_rtu(f"socket://{host}:{port}", unit=self.unit)
+        elif where.startswith("/"):
+            endpoint = self.modbus.add_rtu(where, baud=self.baud, unit=self.unit)
+        else:
+            raise BadInput(f"modbus-rtu endpoint {where!r}: expected pty, socket://HOST:PORT "
+                           "or a tty path")
+        self.endpoints.append(f"modbus-rtu: {endpoint}")
+        return endpoint
+
+    def stop(self) -> None:
+        """Stop motion and every server; release ptys, ports and threads."""
+        for srv in self.serial:
+            srv.stop()
+        self.serial.clear()
+        if self._modbus is not None:
+            self._modbus.stop()
+            self._modbus = None
+        for pair in self._pairs:
+            pair.close()
+        self._pairs.clear()
+
+    def __enter__(self) -> SimServers:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,221 @@
+"""Byte links the serial protocol server talks over: a pseudo-terminal or a TCP port.
+
+Both bind locally (127.0.0.1 by default), never block longer than asked, and release their
+file descriptors and ports on :meth:`close`. ``drop_connection`` is the transport fault
+"disconnect": the TCP connection is closed; on a pseudo-terminal the line goes dead
+(everything in and out is lost) for ``dead_s`` seconds (default 0.1), as when a cable is pulled.
+"""
+
+from __future__ import annotations
+
+import os
+import pty
+import select
+import socket
+import termios
+import threading
+import time
+import tty
+
+from geometry.errors import BadInput
+
+WRITE_WAIT_S = 1.0  # a peer that reads nothing for this long loses what we write
+
+
+class FdLink:
+    """A raw 8N1 line on a tty file descriptor (the master of a pty, or a tty device)."""
+
+    def __init__(self, fd: int, path: str, keep: tuple[int, ...] = (), dead_s: float = 0.1
+                 ) -> None:
+        self._fd = fd
+        self._keep = keep  # further fds to close with this link
+        os.set_blocking(fd, False)
+        self.path = path
+        self.dead_s = dead_s
+        self._dead_until = 0.0
+        self._closed = False
+
+    @property
+    def endpoint(self) -> str:
+        return self.path
+
+    def read(self, timeout: float) -> bytes:
+        """Bytes the client wrote (b"" after ``timeout`` s without any)."""
+        if self._closed:
+            return b""
+        ready, _, _ = select.select([self._fd], [], [], timeout)
+        if not ready:
+            return b""
+        try:
+            data = os.read(self._fd, 4096)
+        except (BlockingIOError, OSError):
+            time.sleep(timeout)
+            return b""
+        return b"" if time.monotonic() < self._dead_until else data
+
+    def write(self, data: bytes) -> None:
+        """Write to the client; bytes nobody reads within WRITE_WAIT_S are lost."""
+        if self._closed or time.monotonic() < self._dead_until:
+            return
+        view = memoryview(data)
+        end = time.monotonic() + WRITE_WAIT_S
+        while view and time.monotonic() < end:
+            _, ready, _ = select.select([], [self._fd], [], 0.05)
+            if not ready:
+                continue
+            try:
+                view = view[os.write(self._fd, view) :]
+            except (BlockingIOError, OSError):
+                time.sleep(0.005)
+
+    def drop_connection(self) -> None:
+        self._dead_until = time.monotonic() + self.dead_s
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            for fd in (self._fd, *self._keep):
+                os.close(fd)
+
+
+class PtyLink(FdLink):
+    """A new pseudo-terminal; clients open :attr:`path` with pyserial as a serial port.
+
+    The slave stays open here too, so the line survives clients coming and going.
+    """
+
+    def __init__(self, dead_s: float = 0.1) -> None:
+        master, slave = pty.openpty()
+        tty.setraw(slave)  # no echo, no line discipline: a raw 8N1 line
+        super().__init__(master, os.ttyname(slave), keep=(slave,), dead_s=dead_s)
+
+
+class TtyLink(FdLink):
+    """An existing tty device (e.g. one end of a socat pty pair), opened raw."""
+
+    def __init__(self, path: str, dead_s: float = 0.1) -> None:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as exc:
+            raise BadInput(f"serial device {path!r}: {exc.strerror}") from None
+        try:
+            tty.setraw(fd)
+        except termios.error as exc:
+            os.close(fd)
+            raise BadInput(f"serial device {path!r} is not a tty") from exc
+        super().__init__(fd, path, dead_s=dead_s)
+
+
+class PtyPair:
+    """Two pseudo-terminals joined back to back (as socat does): a server opens ``server_path``
+    and a client ``client_path`` (used for Modbus RTU on a pseudo-terminal)."""
+
+    def __init__(self) -> None:
+        self._fds: list[int] = []
+        paths = []
+        for _ in range(2):
+            master, slave = pty.openpty()
+            tty.setraw(slave)
+            os.set_blocking(master, False)
+            self._fds += [master, slave]
+            paths.append(os.ttyname(slave))
+        self.server_path, self.client_path = paths
+        self._running = True
+        self._thread = threading.Thread(target=self._pump, daemon=True, name="pty-pair")
+        self._thread.start()
+
+    def _pump(self) -> None:
+        a, b = self._fds[0], self._fds[2]
+        peer = {a: b, b: a}
+        while self._running:
+            ready, _, _ = select.select([a, b], [], [], 0.05)
+            for fd in ready:
+                try:
+                    data = os.read(fd, 4096)
+                    os.write(peer[fd], data)
+                except OSError:
+                    time.sleep(0.01)
+
+    def close(self) -> None:
+        if self._running:
+            self._running = False
+            self._thread.join(timeout=2)
+            for fd in self._fds:
+                os.close(fd)
+
+
+class TcpLink:
+    """A TCP listener serving one client at a time; a new client replaces the old one."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        self._listener = socket.create_server((host, port))
+        self._listener.setblocking(False)
+        self.host, self.port = self._listener.getsockname()[:2]
+        self._conn: socket.socket | None = None
+        self._lock = threading.Lock()
+        self._closed = False
+
+    @property
+    def endpoint(self) -> str:
+        return f"socket://{self.host}:{self.port}"
+
+    def read(self, timeout: float) -> bytes:
+        if self._closed:
+            return b""
+        socks = [self._listener] + ([self._conn] if self._conn else [])
+        try:
+            ready, _, _ = select.select(socks, [], [], timeout)
+        except (OSError, ValueError):
+            return b""
+        if self._listener in ready:
+            try:
+                conn, _ = self._listener.accept()
+            except OSError:
+                return b""
+            conn.settimeout(WRITE_WAIT_S)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            with self._lock:
+                old, self._conn = self._conn, conn
+            if old:
+                old.close()
+            return b""
+        conn = self._conn
+        if conn is None or conn not in ready:
+            return b""
+        try:
+            data = conn.recv(4096)
+        except OSError:
+            data = b""
+        if not data:
+            self._drop(conn)
+        return data
+
+    def write(self, data: bytes) -> None:
+        conn = self._conn
+        if conn is None:
+            return
+        try:
+            conn.sendall(data)
+        except OSError:
+            self._drop(conn)
+
+    def _drop(self, conn: socket.socket) -> None:
+        with self._lock:
+            if self._conn is conn:
+                self._conn = None
+        try:
+            conn.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        conn.close()
+
+    def drop_connection(self) -> None:
+        conn = self._conn
+        if conn is not None:
+            self._drop(conn)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.drop_connection()
+            self._listener.close()

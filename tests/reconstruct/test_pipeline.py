@@ -1,0 +1,133 @@
+"""The pipeline on synthetic flanks: compensation, deviations, metrics (SPEC 4.1, 4.7, 4.8)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from geometry.errors import BadInput
+from reconstruct.deviations import FORM_TERMS, split_form
+from reconstruct.outputs import write_outputs
+from reconstruct.pipeline import Options, build_surface, compensate, reconstruct
+from reconstruct.scan import Scan
+from reconstruct.synthetic import SyntheticFlank
+from tests.reconstruct.test_nurbs import reference_point
+
+
+def _scans(flank, sigma=3e-4, seed=1, radius=1.0, normals=True):
+    f, p = flank.lines(17, 31)
+    build = flank.scan(f, p, radius, sigma=sigma, seed=seed, with_normals=normals)
+    fv, pv = flank.lines(4, 31, face=(-0.6, 0.6))
+    val = flank.scan(fv + 0.05, pv, radius, sigma=sigma, seed=seed + 100, with_normals=normals)
+    return build, val
+
+
+@pytest.mark.parametrize("with_flank", [True, False])
+def test_compensation_recovers_the_true_flank(worn, with_flank):
+    build, _ = _scans(worn, sigma=0.0, radius=2.0)
+    normals = build.normals if with_flank else None
+    comp = compensate(build, 2.0, normals, worn if with_flank else None)
+    err = np.abs(worn.true_distance(comp.points))
+    # mm: a 2 mm ball on the steep edge of an 8 µm deep wear patch
+    assert err.max() < 0.3e-3 and err.mean() < 0.03e-3
+
+
+def test_probe_radius_must_fit():
+    # probing the concave side (from below the dome, radius of curvature 8 mm) with a ball
+    # larger than that folds the compensated surface
+    flank = SyntheticFlank(rx=20.0, ry=8.0)
+    f, p = flank.lines(8, 12)
+    pt, n = flank.true_surface(f, p)
+    scan = Scan.from_arrays((pt - 50.0 * n).reshape(-1, 3), np.repeat(np.arange(8), 12),
+                            normals=-n.reshape(-1, 3))
+    with pytest.raises(BadInput, match="probe radius 50 mm does not fit"):
+        compensate(scan, 50.0, scan.normals)
+    compensate(scan, 0.0, scan.normals)
+    build, _ = _scans(SyntheticFlank())
+    with pytest.raises(BadInput, match="does not fit the data"):
+        build_surface(build, 3.0, SyntheticFlank())
+
+
+def test_form_terms_are_recovered():
+    form = {"offset": 1e-3, "pressure_angle": 3e-3, "spiral_angle": -2e-3,
+            "profile_crowning": 1.5e-3, "lengthwise_crowning": -2.5e-3, "twist": 1e-3}
+    flank = SyntheticFlank(form=form)
+    build, _ = _scans(flank, sigma=1e-4)
+    res = build_surface(build, 1.0, flank)
+    for k in FORM_TERMS:
+        assert res.form_terms[k] == pytest.approx(form[k], abs=0.1e-3)
+    assert np.abs(res.deviation.d - res.form).max() < 0.6e-3
+    terms, fitted = split_form(res.deviation.face, res.deviation.profile, res.form)
+    assert np.allclose(fitted, res.form)
+
+
+def test_toothscan_beats_baseline_and_meets_tolerance(worn):
+    build, val = _scans(worn)
+    res = reconstruct(build, 1.0, worn, val, worn.true_distance)
+    s = res.summary
+    for key in ("mean_normal_um", "max_normal_um", "mean_true_um", "max_true_um"):
+        assert s["toothscan"][key] < s["baseline"][key]
+    assert s["toothscan"]["mean_normal_um"] < 0.7 and s["toothscan"]["max_normal_um"] < 2.5
+    assert s["local_interpolation"]["within_tolerance"]
+    # every wear point lies within tolerance of the model (closest-point distance)
+    wear = res.segmentation.wear_vertices(res.comp.faces, len(res.comp.points))
+    _, _, _, dist = res.model.closest(res.comp.points[wear], res.uv[wear])
+    assert np.abs(dist).max() <= s["tolerance_um"] * 1e-3 * 1.01
+    assert s["toothscan"]["points"] > s["baseline"]["points"]
+
+
+def test_without_design_uses_best_fit_reference(worn):
+    build, val = _scans(worn, normals=False)
+    res = reconstruct(build, 1.0, None, val)
+    assert res.deviation.reference == "best-fit"
+    assert res.summary["toothscan"]["mean_normal_um"] < res.summary["baseline"]["mean_normal_um"]
+
+
+def test_outputs(worn, tmp_path):
+    build, val = _scans(worn)
+    res = reconstruct(build, 1.0, worn, val, worn.true_distance, Options(segmentation="papers"))
+    files = write_outputs(res, tmp_path, step=True)
+    for name in ("model.json", "mesh.ply", "segmentation.json", "deviations.csv",
+                 "summary.json", "deviation.png", "segmentation.png", "errors.png",
+                 "report.html"):
+        assert (tmp_path / name).stat().st_size > 0
+    model = json.loads((tmp_path / "model.json").read_text())
+    uv = np.random.default_rng(0).uniform(0, 1, (10, 2))
+    ref = np.array([reference_point(model, u, v) for u, v in uv])
+    assert np.abs(ref - res.model.points(uv)).max() < 1e-9
+    import trimesh
+
+    mesh = trimesh.load(tmp_path / "mesh.ply", process=False)
+    assert np.allclose(mesh.vertices, res.comp.points) and len(mesh.faces) == len(res.comp.faces)
+    seg = json.loads((tmp_path / "segmentation.json").read_text())
+    assert len(seg["labels"]) == len(res.comp.faces) and seg["method"] == "papers"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("points", "meshes", "time_s", "area_ratio", "mean_de_um", "max_de_um",
+                "mean_normal_um", "max_normal_um"):
+        assert key in summary["baseline"] and key in summary["toothscan"]
+    assert ("step" in files) == summary["step"].startswith("written")
+    lines = (tmp_path / "deviations.csv").read_text().splitlines()
+    assert len(lines) == len(build.centres) + 1 and lines[0].startswith("line,index,x,y,z")
+    assert 'href="model.json"' in (tmp_path / "report.html").read_text()
+
+
+@pytest.mark.parametrize("with_flank", [True, False])
+def test_lines_of_unequal_length(worn, with_flank):
+    rng = np.random.default_rng(0)
+    parts = []
+    for k, fk in enumerate(np.linspace(-0.85, 0.85, 17)):
+        p = np.linspace(-0.9, 0.9, int(rng.integers(25, 36)))
+        parts.append(worn.scan(np.full((1, len(p)), fk) + 0.03 * p, p[None], 1.0, sigma=3e-4,
+                               seed=k))
+    scan = Scan.from_arrays(np.concatenate([s.centres for s in parts]),
+                            np.concatenate([np.full(len(s.centres), k)
+                                            for k, s in enumerate(parts)]),
+                            normals=np.concatenate([s.normals for s in parts]))
+    assert not scan.is_grid
+    _, val = _scans(worn)
+    res = reconstruct(scan, 1.0, worn if with_flank else None, val, worn.true_distance)
+    s = res.summary
+    assert s["parametrization"] == ("nominal" if with_flank else "chord")
+    assert s["toothscan"]["mean_true_um"] < 0.4 < s["baseline"]["mean_true_um"]
