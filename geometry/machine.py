@@ -132,14 +132,16 @@ class Machine:
 
     # --- the flank in the member frame --------------------------------------------------
 
-    def _to_member(self, r_m: np.ndarray, n_m: np.ndarray, psi: np.ndarray | float
+    def _to_member(self, r_m: np.ndarray, n_m: np.ndarray, psi: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray]:
-        psi = np.broadcast_to(np.asarray(psi, float), r_m.shape[:-1])
+        """Machine frame -> member frame with the work turned by psi (None: not turned)."""
         bm = self.machine_to_member.T
-        rel = turn_axis(r_m - self.root_apex_machine, self.work_axis, -psi)
-        r_w = rel @ bm + np.array([0.0, 0.0, self.blank.root_apex])
-        n_w = turn_axis(n_m, self.work_axis, -psi) @ bm
-        return r_w, n_w
+        rel = r_m - self.root_apex_machine
+        if psi is not None:
+            psi = np.broadcast_to(np.asarray(psi, float), r_m.shape[:-1])
+            rel = turn_axis(rel, self.work_axis, -psi)
+            n_m = turn_axis(n_m, self.work_axis, -psi)
+        return rel @ bm + np.array([0.0, 0.0, self.blank.root_apex]), n_m @ bm
 
     def formate(self, s: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Formate (non-generated) flank: the cutter surface placed by the settings."""
@@ -147,7 +149,7 @@ class Machine:
         rot = self.cutter_rotation
         r_m = r_t @ rot.T + self.cutter_centre
         n_m = n_t @ rot.T
-        return self._to_member(r_m, n_m, 0.0)
+        return self._to_member(r_m, n_m, None)
 
     def relative_velocity(self, r_m: np.ndarray) -> np.ndarray:
         """Velocity of the cutter point relative to the work, machine frame, per unit work rate."""
