@@ -6,21 +6,13 @@ from pathlib import Path
 
 import click
 
+from acquisition.commands._stored import stored_run_options
 from acquisition.rebuild import rebuild
 from acquisition.store import RunStore
 
 
 @click.command()
-@click.argument("run")
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
-@click.option("-o", "--output", required=True, type=click.Path(file_okay=False),
-              help="Output directory.")
-@click.option("--design", "design_path", type=click.Path(dir_okay=False), default=None,
-              help="Design file of the run (default: the shipped example with the run's design "
-                   "hash, if any): deviations and segmentation against the nominal.")
-@click.option("--tooth", type=int, default=None, help="The tooth to rebuild (if several).")
-@click.option("--flank", type=click.Choice(["concave", "convex"]), default=None,
-              help="The flank to rebuild (if both).")
+@stored_run_options
 def reprocess(run: str, db: str, output: str, design_path: str | None, tooth: int | None,
               flank: str | None) -> None:
     """Rebuild the model of a stored run from its documents (the live path, offline)."""

@@ -1,0 +1,27 @@
+"""Options shared by the commands that rebuild a stored run (reprocess, report)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import click
+
+
+def stored_run_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """RUN, --db, -o, --design, --tooth, --flank."""
+    for option in reversed([
+        click.argument("run"),
+        click.option("--db", required=True, type=click.Path(dir_okay=False),
+                     help="Run store (SQLite)."),
+        click.option("-o", "--output", required=True, type=click.Path(file_okay=False),
+                     help="Output directory."),
+        click.option("--design", "design_path", type=click.Path(dir_okay=False), default=None,
+                     help="Design file of the run (default: the shipped example with the run's "
+                          "design hash, if any): deviations and segmentation against nominal."),
+        click.option("--tooth", type=int, default=None, help="The tooth (if several)."),
+        click.option("--flank", type=click.Choice(["concave", "convex"]), default=None,
+                     help="The flank (if both)."),
+    ]):
+        command = option(command)
+    return command
