@@ -117,8 +117,8 @@ def split_form(face: np.ndarray, profile: np.ndarray, d: np.ndarray,
     a = form_basis(face, profile)
     w = np.ones(len(d)) if use is None or use.sum() < 12 else np.where(use, 1.0, 1e-3)
     for _ in range(1 + (iterations if sigma is not None else 0)):
-        sw = np.sqrt(w)
-        coef, *_ = np.linalg.lstsq(a * sw[:, None], d * sw, rcond=None)
+        aw = a * w[:, None]
+        coef = np.linalg.solve(aw.T @ a + 1e-15 * np.eye(a.shape[1]), aw.T @ d)
         if sigma is not None:
             w = np.where(d - a @ coef < -2.0 * sigma, 0.01, 1.0)
     return dict(zip(FORM_TERMS, map(float, coef), strict=True)), a @ coef

@@ -166,11 +166,9 @@ def inertia_normals(
             mass = area
         for q in range(6):
             m[:, q] += np.bincount(faces[:, corner], weights=flat[q] * mass, minlength=nv)
-    full = m[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(nv, 3, 3)
-    # scale each matrix so eigh is well conditioned for any mesh size
-    scale = np.maximum(full[:, [0, 1, 2], [0, 1, 2]].sum(axis=1), 1e-300)
-    _, vec = np.linalg.eigh(full / scale[:, None, None])
-    normals = vec[:, :, 0]
+    # scale each matrix by its trace so the eigen-solve is well conditioned for any mesh size
+    m /= np.maximum(m[:, 0] + m[:, 3] + m[:, 5], 1e-300)[:, None]
+    normals = _smallest_eigenvector(m)
     if orient is None:
         orient = np.zeros((nv, 3))
         for corner in range(3):
@@ -179,6 +177,41 @@ def inertia_normals(
                                             minlength=nv)
     sign = np.where(np.einsum("ij,ij->i", normals, orient) < 0, -1.0, 1.0)
     return normals * sign[:, None]
+
+
+def _smallest_eigenvector(m: np.ndarray) -> np.ndarray:
+    """Unit eigenvectors of the smallest eigenvalue of symmetric 3 x 3 matrices given by
+    their upper triangles m (N, 6) = (xx, xy, xz, yy, yz, zz), in closed form: the
+    trigonometric eigenvalue formula, then the largest cross product of two rows of
+    M - lambda I. Falls back to ``numpy.linalg.eigh`` where that cross product vanishes
+    (a repeated smallest eigenvalue)."""
+    a00, a01, a02, a11, a12, a22 = m.T
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    p = np.sqrt(np.maximum(p2, 0.0) / 6.0)
+    ps = np.where(p > 0, p, 1.0)
+    b00, b11, b22 = (a00 - q) / ps, (a11 - q) / ps, (a22 - q) / ps
+    b01, b02, b12 = a01 / ps, a02 / ps, a12 / ps
+    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+           + b02 * (b01 * b12 - b11 * b02))
+    phi = np.arccos(np.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    r0 = np.stack([a00 - lam, a01, a02], axis=1)
+    r1 = np.stack([a01, a11 - lam, a12], axis=1)
+    r2 = np.stack([a02, a12, a22 - lam], axis=1)
+    cands = np.stack([np.cross(r0, r1), np.cross(r0, r2), np.cross(r1, r2)], axis=1)
+    norm = np.linalg.norm(cands, axis=2)
+    best = np.argmax(norm, axis=1)
+    rows = np.arange(len(m))
+    vec = cands[rows, best]
+    size = norm[rows, best]
+    bad = size < 1e-12
+    if bad.any():
+        full = m[bad][:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+        vec[bad] = np.linalg.eigh(full)[1][:, :, 0]
+        size[bad] = 1.0
+    return vec / size[:, None]
 
 
 def to_trimesh(vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:

@@ -395,7 +395,7 @@ def local_interpolation(
     uv = np.array(uv, dtype=float)
 
     def normal_error(s: NurbsSurface) -> np.ndarray:
-        uv[check] = s.closest(targets[check], uv[check], iterations=3)[0]
+        uv[check] = s.closest(targets[check], uv[check], iterations=2)[0]
         return np.einsum("ij,ij->i", targets - s.points(uv), normals)
 
     en = normal_error(surf)
@@ -425,7 +425,7 @@ def local_interpolation(
         en = normal_error(surf)
         # weights along the normal of the residual, vertices fixed; kept only if it helps
         p = surf.points(uv)
-        coo = rational_basis(surf, uv)[:, cols].tocoo()
+        coo = rc.tocoo()  # the basis of this pass (weights unchanged by dV)
         coo.data = coo.data / surf.weights.ravel()[cols][coo.col]
         vmp = surf.control.reshape(-1, 3)[cols][coo.col] - p[coo.row]
         jac = sp.csr_matrix((coo.data * np.einsum("ij,ij->i", vmp, normals[coo.row]),

@@ -351,7 +351,8 @@ def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmenta
            wear_v: np.ndarray, tol: float, densify: bool, max_ctrl: int):
     """Local interpolation targets: the wear points; densified points at the centroids and
     edge midpoints of the wear triangles (targets: the model plus the area-weighted
-    residuals of their vertices); every other
+    residuals of their vertices; only where the points do not already outnumber the control
+    points four times); every other
     point held at its current model position with a small weight, so the fit stays local."""
     faces = comp.faces
     if not wear_v.any():
@@ -364,7 +365,7 @@ def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmenta
     w = np.where(wear_v, 1.0, 0.1)
     check = wear_v
     dense_uv = np.zeros((0, 2))
-    if densify:
+    if densify and len(uv) < 4 * model.control.shape[0] * model.control.shape[1]:
         wf = faces[seg.wear]
         edges = np.unique(np.sort(np.concatenate([wf[:, [0, 1]], wf[:, [1, 2]], wf[:, [2, 0]]]),
                                   axis=1), axis=0)

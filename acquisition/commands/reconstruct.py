@@ -25,12 +25,15 @@ from geometry.errors import BadInput
               default="auto", show_default=True)
 @click.option("--tolerance", type=float, default=None,
               help="Local-interpolation tolerance, µm (default 3 sigma of the noise).")
+@click.option("--flip-normals", is_flag=True,
+              help="Without nx,ny,nz and --design: the material lies on the (root to tip) x "
+                   "(toe to heel) side (default: the other side, as on a convex gear flank).")
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
               help="Output directory.")
 @click.option("--step", is_flag=True, help="Also write model.step (needs cadquery-ocp).")
 def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None, member: str,
                 flank: str, validation: Path | None, segmentation: str,
-                tolerance: float | None, output: Path, step: bool) -> None:
+                tolerance: float | None, flip_normals: bool, output: Path, step: bool) -> None:
     """Build the NURBS model, wear segmentation, deviation maps and report of POINTS.csv."""
     from reconstruct.outputs import write_outputs
     from reconstruct.pipeline import Options
@@ -49,7 +52,7 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
         from geometry.flank import nominal_flank
 
         nominal = nominal_flank(load_design(design_path), member=member, side=flank)
-    opts = Options(segmentation=segmentation,
+    opts = Options(segmentation=segmentation, flip=flip_normals,
                    tolerance=None if tolerance is None else tolerance * 1e-3)
     result = run(scan, probe_radius, nominal, val, opts=opts)
     files = write_outputs(result, output, step=step)
