@@ -54,6 +54,30 @@ def model_difference(a: Any, b: Any) -> float:
     return max(diffs)
 
 
+def add_ground_truth(result: Any, validation: Any, sim: Any, flank: Any) -> None:
+    """Score the model against the simulator's true flank (only a simulator knows it): the
+    error of both methods at the validation lines and the segmentation's intersection over
+    union with the true wear labels, added to ``result.summary``."""
+    from reconstruct.pipeline import evaluate
+
+    side = flank.side
+
+    def truth(points: np.ndarray) -> np.ndarray:
+        _, _, f, p, d = flank.project(points)
+        return d - sim.truth.deviation(f, p, side)
+
+    if validation is not None:
+        metrics = evaluate(result, validation, truth, flank)
+        for method in ("baseline", "toothscan"):
+            result.summary[method].update(metrics[method])
+    dev, faces = result.deviation, result.comp.faces
+    worn = sim.truth.label(dev.face, dev.profile, side)[faces].mean(axis=1) > 0.5
+    wear = result.segmentation.wear
+    result.summary["segmentation_iou_vs_truth"] = float(
+        (worn & wear).sum() / max((worn | wear).sum(), 1))
+    result.summary["true_wear_area_ratio"] = float(worn.mean())
+
+
 def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validation: int = 4,
              scenario: str = "severe", seed: int = 1, accel: float | None = 20.0,
              probe_radius: float = 1.0, progress: bool = True,
@@ -112,6 +136,7 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
     with RunStore(db, create=False) as store:
         built = rebuild(store, run.run_id, design=design)
         diff = model_difference(live.result.model, built.result.model)
+        add_ground_truth(built.result, live.scan(validation=True), sim, flank)
         files = write_run_report(store, built, out)
     clock["offline_s"] = time.perf_counter() - t2
     files["db"], files["jsonl"], files["plan"] = db, out / "run.jsonl", out / "plan.json"

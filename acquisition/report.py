@@ -36,8 +36,8 @@ ROWS = [
     ("max_de_um", "Maximum absolute error Δe / µm"),
     ("mean_normal_um", "Average normal error / µm"),
     ("max_normal_um", "Maximum normal error / µm"),
-    ("mean_true_um", "Average error against the true flank / µm"),
-    ("max_true_um", "Maximum error against the true flank / µm"),
+    ("mean_true_um", "Average error vs true flank / µm"),
+    ("max_true_um", "Maximum error vs true flank / µm"),
 ]
 
 
@@ -108,6 +108,14 @@ def write_run_report(store: RunStore, built: Rebuilt, out_dir: str | Path) -> di
     files["report"] = out / "report.html"
     files["report"].write_text(_html(built, plan, timings, files))
     return files
+
+
+def _truth_note(summary: dict[str, Any]) -> str:
+    if "segmentation_iou_vs_truth" not in summary:
+        return ""
+    return (f" Against the simulator's ground truth (true worn area "
+            f"{100 * summary['true_wear_area_ratio']:.1f} %): intersection over union "
+            f"{summary['segmentation_iou_vs_truth']:.2f}.")
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
@@ -191,7 +199,8 @@ into the five form terms and the residual (wear, pits, noise).</p>
 {_table(["form term", "µm"], form)}
 <h2>Wear segmentation</h2>
 <p>Method {html.escape(result.segmentation.method)}: wear area ratio
-<b>{100 * result.segmentation.area_ratio:.1f} %</b> of the measured flank.</p>
+<b>{100 * result.segmentation.area_ratio:.1f} %</b> of the measured flank.{_truth_note(summary)}
+</p>
 {img("segmentation_png")}
 <h2>Errors at the validation lines</h2>
 {img("errors_png") or "<p>No validation lines in this run.</p>"}

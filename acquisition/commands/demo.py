@@ -46,6 +46,11 @@ def demo(output: Path, lines: int, points: int, validation_lines: int, scenario:
                   f"(max difference {res.live_offline_max_diff:.1e} mm)")
     print_comparison(res.summary, f"Run {res.run_id}: {scenario} scenario, noise 0.3 µm",
                      console)
+    if "segmentation_iou_vs_truth" in res.summary:
+        console.print(f"wear segmentation vs simulator ground truth: IoU "
+                      f"{res.summary['segmentation_iou_vs_truth']:.2f} (true worn area "
+                      f"{100 * res.summary['true_wear_area_ratio']:.1f} %, found "
+                      f"{100 * res.summary['area_ratio']:.1f} %)")
     for key in ("report", "model", "mesh", "segmentation", "deviations", "summary", "db",
                 "jsonl", "plan"):
         if key in res.files:

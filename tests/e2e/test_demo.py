@@ -46,6 +46,10 @@ def test_report_files_and_figures(demo) -> None:
         assert f'src="{img}"' in page
     summary = json.loads((out / "summary.json").read_text())
     assert summary["toothscan"]["points"] >= 7 * 13
+    # The demo scores against the simulator's ground truth as well.
+    assert 0.0 <= summary["segmentation_iou_vs_truth"] <= 1.0
+    assert summary["toothscan"]["max_true_um"] < summary["baseline"]["max_true_um"]
+    assert "Against the simulator's ground truth" in page
     assert summary["baseline"]["meshes"] == 2 * (13 - 1) * (7 - 1)
     model = json.loads((out / "model.json").read_text())
     assert model["type"] == "nurbs_surface" and model["units"] == "mm"
