@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from scipy.interpolate import make_interp_spline
 
 from geometry.design import Design
 from geometry.errors import BadInput
@@ -21,7 +22,7 @@ from geometry.machine import rot_z
 from geometry.plan import ScanLine, ScanPlan
 
 LINE_SPACING = 1.0 / 16.0  # of the angular pitch
-_DENSE = 241
+_DENSE = 121
 
 
 def _sides(flank: str) -> list[str]:
@@ -184,8 +185,10 @@ def _equal_arc(field: ContactAngleField, levels: np.ndarray,
     for (k, face, prof), chunk in zip(polylines, np.split(pts, np.cumsum(sizes)[:-1]),
                                       strict=True):
         arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(chunk, axis=0), axis=1))]
-        faces.append(np.interp(s * arc[-1], arc, face))
-        profs.append(np.interp(s * arc[-1], arc, prof))
+        curve = make_interp_spline(arc, np.column_stack([face, prof]), k=min(3, len(arc) - 1))
+        at = curve(s * arc[-1])
+        faces.append(at[:, 0])
+        profs.append(at[:, 1])
         lvls.append(np.full(n, levels[k]))
     f_all, p_all, l_all = np.concatenate(faces), np.concatenate(profs), np.concatenate(lvls)
     inner = np.tile(np.r_[False, np.ones(n - 2, bool), False], len(polylines))

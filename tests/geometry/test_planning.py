@@ -86,7 +86,7 @@ def test_contact_line_plan_shape_and_spacing(plan: ScanPlan) -> None:
         assert np.all(np.abs(line.face) <= 0.9 + 1e-9)
         assert np.all(np.abs(line.profile) <= 0.9 + 1e-9)
         seg = np.linalg.norm(np.diff(line.points, axis=0), axis=1)
-        assert np.ptp(seg) < 1e-3 * seg.mean()  # equal arc length
+        assert np.ptp(seg) < 1e-4 * seg.mean()  # equal arc length
         assert np.allclose(np.linalg.norm(line.probe_centres - line.points, axis=1), 1.0)
     means = [float(np.mean(line.face)) for line in plan.lines]
     assert means == sorted(means)  # toe to heel
