@@ -105,14 +105,13 @@ class ScanPlan:
                     "flank": line.flank or self.flank,
                     "role": line.role,
                     "targets": [
-                        {
-                            "point": _vec(line.points[j]),
-                            "normal": _vec(line.normals[j]),
-                            "probe_centre": _vec(line.probe_centres[j]),
-                            "face": float(line.face[j]),
-                            "profile": float(line.profile[j]),
-                        }
-                        for j in range(len(line))
+                        {"point": p, "normal": n, "probe_centre": c, "face": f, "profile": q}
+                        for p, n, c, f, q in zip(
+                            np.asarray(line.points, float).tolist(),
+                            np.asarray(line.normals, float).tolist(),
+                            np.asarray(line.probe_centres, float).tolist(),
+                            np.asarray(line.face, float).tolist(),
+                            np.asarray(line.profile, float).tolist(), strict=True)
                     ],
                 }
                 for line in self.lines
