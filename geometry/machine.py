@@ -25,6 +25,7 @@ Sign convention (fixed here, tested in tests/geometry/test_machine.py):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -78,30 +79,30 @@ class Machine:
     def hand(self) -> float:
         return self.blank.hand_sign
 
-    @property
+    @cached_property
     def cutter_centre(self) -> np.ndarray:
         s = self.settings
         q = self.hand * s.cradle_angle
         return np.array([s.radial_setting * np.cos(q), s.radial_setting * np.sin(q), 0.0])
 
-    @property
+    @cached_property
     def cutter_rotation(self) -> np.ndarray:
         s = self.settings
         j, i = self.hand * s.swivel, self.hand * s.tilt
         return rot_z(j) @ rot_x(i) @ rot_z(-j)
 
-    @property
+    @cached_property
     def work_axis(self) -> np.ndarray:
         g = self.settings.machine_root_angle
         return np.array([np.cos(g), 0.0, np.sin(g)])
 
-    @property
+    @cached_property
     def root_apex_machine(self) -> np.ndarray:
         s = self.settings
         return (s.machine_center_to_back * self.work_axis
                 + np.array([0.0, self.hand * s.blank_offset, s.sliding_base]))
 
-    @property
+    @cached_property
     def machine_to_member(self) -> np.ndarray:
         """Rotation B taking machine axes to member axes at work angle 0."""
         g = self.settings.machine_root_angle
