@@ -24,7 +24,11 @@ def _min_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
         d = u - v
         return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
-    x, y, z = sq(b, c), sq(c, a), sq(a, b)
+    return _min_angle_sq(sq(b, c), sq(c, a), sq(a, b))
+
+
+def _min_angle_sq(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Smallest interior angle (rad) of triangles with squared side lengths x, y, z."""
     lo = np.minimum(np.minimum(x, y), z)
     hi = np.maximum(np.maximum(x, y), z)
     mid = x + y + z - lo - hi
@@ -70,28 +74,57 @@ def triangulate_lines(
     val[i0 == 0] = 0.0
     choice = np.zeros((n_strips, kmax + 1, w), dtype=bool)
     rows = np.arange(n_strips)[:, None]
-    for k in range(1, kmax + 1):
-        i = lo[:, k:k + 1] + wi
-        j = k - i
-        active = (k <= steps)[:, None]
-        ok = (i >= 0) & (i < m[:, None]) & (j >= 0) & (j < n[:, None])
-        # A step: from (i-1, j), triangle (A[i-1], A[i], B[j])
-        wa = i - 1 - lo[:, k - 1:k]
-        va = np.where((wa >= 0) & (wa < w) & (i >= 1), val[rows, np.clip(wa, 0, w - 1)], neg)
-        ia = oa[:, None] + np.clip(i, 0, m[:, None] - 1)
-        ia1 = oa[:, None] + np.clip(i - 1, 0, m[:, None] - 1)
-        jb = ob[:, None] + np.clip(j, 0, n[:, None] - 1)
-        ang_a = _min_angle(points[ia1], points[ia], points[jb])
-        # B step: from (i, j-1), triangle (A[i], B[j], B[j-1])
-        wb = i - lo[:, k - 1:k]
-        vb = np.where((wb >= 0) & (wb < w) & (j >= 1), val[rows, np.clip(wb, 0, w - 1)], neg)
-        jb1 = ob[:, None] + np.clip(j - 1, 0, n[:, None] - 1)
-        ang_b = _min_angle(points[ia], points[jb], points[jb1])
-        ca = va + ang_a
-        cb = vb + ang_b
-        new = np.where(ok, np.where(ca >= cb - tie, ca, cb), neg)
-        choice[:, k] = ca >= cb - tie
-        val = np.where(active, new, val)
+    mc, nc, oac, obc = m[:, None, None], n[:, None, None], oa[:, None, None], ob[:, None, None]
+    xyz = [np.ascontiguousarray(points[:, q]) for q in range(3)]
+
+    def sq(p: np.ndarray, q: np.ndarray) -> np.ndarray:  # squared distances of points p, q
+        d0, d1, d2 = (c[p] - c[q] for c in xyz)
+        return d0 * d0 + d1 * d1 + d2 * d2
+
+    # squared length of the segment ending at each point along its line (garbage at a line's
+    # first point, which no step uses)
+    seg = sq(np.maximum(np.arange(len(points)) - 1, 0), np.arange(len(points)))
+    block = max(1, 250_000 // max(n_strips * w, 1))
+    for k0 in range(1, kmax + 1, block):
+        # The step triangles' smallest angles for a block of steps at once (the recurrence
+        # itself is sequential in k). Cell (i, j) of step k, D(i, j) = |A[i] - B[j]|^2:
+        # A step from (i-1, j), triangle (A[i-1], A[i], B[j]), sides D(i, j), D(i-1, j) and
+        # |A[i-1] A[i]|^2; B step from (i, j-1), triangle (A[i], B[j], B[j-1]), sides
+        # |B[j-1] B[j]|^2, D(i, j-1) and D(i, j). D(i-1, j) and D(i, j-1) are cells of step
+        # k-1, read at the same window slots as the recurrence reads its values.
+        kb = np.arange(k0, min(k0 + block, kmax + 1))
+        kp = np.r_[k0 - 1, kb]
+        ip = lo[:, kp][:, :, None] + wi                      # (strips, block + 1, w)
+        jp = kp[None, :, None] - ip
+        ia_all = oac + np.clip(ip, 0, mc - 1)
+        jb_all = obc + np.clip(jp, 0, nc - 1)
+        dd = sq(ia_all, jb_all)
+        ib, jbk = ip[:, 1:], jp[:, 1:]
+        ia, jb = ia_all[:, 1:], jb_all[:, 1:]
+        d_cur, d_prev = dd[:, 1:], dd[:, :-1]
+        base = lo[:, kb - 1][:, :, None]
+        wa = ib - 1 - base
+        wb = ib - base
+        ma = (wa >= 0) & (wa < w) & (ib >= 1)
+        mb = (wb >= 0) & (wb < w) & (jbk >= 1)
+        wa = np.clip(wa, 0, w - 1)
+        wb = np.clip(wb, 0, w - 1)
+        ang_ab = _min_angle_sq(d_cur, np.take_along_axis(d_prev, wa, axis=2), seg[ia])
+        ang_bb = _min_angle_sq(seg[jb], np.take_along_axis(d_prev, wb, axis=2), d_cur)
+        ok_b = (ib >= 0) & (ib < mc) & (jbk >= 0) & (jbk < nc)
+        act_b = kb[None, :] <= steps[:, None]
+        fa = rows[:, :, None] * w + wa                       # flat slots of val
+        fb = rows[:, :, None] * w + wb
+        for c, k in enumerate(kb):
+            flat = val.ravel()
+            va = np.where(ma[:, c], flat[fa[:, c]], neg)
+            vb = np.where(mb[:, c], flat[fb[:, c]], neg)
+            ca = va + ang_ab[:, c]
+            cb = vb + ang_bb[:, c]
+            by_a = ca >= cb - tie
+            choice[:, k] = by_a
+            val = np.where(act_b[:, c:c + 1], np.where(ok_b[:, c], np.where(by_a, ca, cb), neg),
+                           val)
     # backtrack every strip from its end (m-1, n-1)
     tri = np.zeros((n_strips, kmax, 3), dtype=np.int64)
     i = m - 1
@@ -152,12 +185,17 @@ def inertia_normals(
     m = np.zeros((nv, 6))
     iu = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
     corners = vertices[faces]
+    # coordinates (3, F) of each corner, contiguous per component
+    comp = [np.ascontiguousarray(corners[:, k].T) for k in range(3)]
     for corner in range(3):
         p = corners[:, corner]
         if exact:
-            rel = corners - p[:, None, :]
-            s = rel.sum(axis=1)
-            flat = [(rel[:, :, a] * rel[:, :, b]).sum(axis=1) + s[:, a] * s[:, b]
+            # rel = corners - p vanishes at the corner itself: the sums over the three
+            # vertices are the sums over the other two (in vertex order)
+            lo, hi = (k for k in range(3) if k != corner)
+            r1, r2 = comp[lo] - comp[corner], comp[hi] - comp[corner]
+            s = r1 + r2
+            flat = [(r1[a] * r1[b] + r2[a] * r2[b]) + s[a] * s[b]
                     for a, b in zip(*iu, strict=True)]
             mass = area / 12.0
         else:
@@ -302,3 +340,43 @@ def closest_points_on_mesh(
     order = np.lexsort((d, qi))
     first = order[np.r_[True, qi[order][1:] != qi[order][:-1]]]
     return q[first], d[first], ci[first], bary[first]
+
+
+def boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """Edges (E, 2) of the mesh boundary (used by one triangle only), vertex pairs sorted."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    edges, count = np.unique(e, axis=0, return_counts=True)
+    return edges[count == 1]
+
+
+def beyond_boundary(vertices: np.ndarray, faces: np.ndarray, query: np.ndarray,
+                    foot: np.ndarray, face: np.ndarray, bary: np.ndarray,
+                    eps: float = 1e-9) -> np.ndarray:
+    """How far (mm) each query point lies beyond the mesh boundary, in the tangent plane.
+
+    ``foot``, ``face``, ``bary`` are its closest mesh point, triangle and barycentrics
+    (:func:`closest_points_on_mesh`). A point whose closest mesh point lies inside a triangle
+    or on an inner edge or vertex is over the mesh (0); where the closest point lies on a
+    boundary edge or vertex (barycentric coordinates within ``eps`` of 0 opposite it), the
+    distance is the part of query - foot in the plane of that triangle.
+    """
+    n_v = len(vertices)
+    bnd = boundary_edges(faces)
+    on_bnd_vertex = np.zeros(n_v, dtype=bool)
+    on_bnd_vertex[bnd.ravel()] = True
+    tri = faces[face]
+    zero = bary <= eps
+    n_zero = zero.sum(axis=1)
+    # one zero: the closest point is on the edge opposite the zero corner
+    k = np.argmax(zero, axis=1)
+    rows = np.arange(len(tri))
+    a, b = tri[rows, (k + 1) % 3], tri[rows, (k + 2) % 3]
+    key = np.minimum(a, b).astype(np.int64) * n_v + np.maximum(a, b)
+    on_edge = (n_zero == 1) & np.isin(key, bnd[:, 0].astype(np.int64) * n_v + bnd[:, 1])
+    # two zeros: the closest point is the corner with the largest coordinate
+    corner = tri[rows, np.argmax(bary, axis=1)]
+    on_vertex = (n_zero >= 2) & on_bnd_vertex[corner]
+    nrm, _, _ = face_geometry(vertices, tri)
+    d = query - foot
+    tangential = d - np.einsum("ij,ij->i", d, nrm)[:, None] * nrm
+    return np.where(on_edge | on_vertex, np.linalg.norm(tangential, axis=1), 0.0)

@@ -126,6 +126,10 @@ class NurbsSurface:
         return NurbsSurface(self.knots_u, self.knots_v, control, w, self.degree, dict(self.info))
 
 
+# Ridge of the vertex-move solve, relative to the mean diagonal: holds control points that no
+# data point supports (between scan lines) where they are, at ~1 % damping of supported ones.
+LOCAL_RIDGE = 1e-2
+
 def greville(knots: np.ndarray, degree: int = DEGREE) -> np.ndarray:
     """Greville abscissae of the control points."""
     n = len(knots) - degree - 1
@@ -174,6 +178,15 @@ def _solve_axis(b: sp.csr_matrix, rhs: np.ndarray, ridge: float) -> np.ndarray:
         a = a + ridge * _second_difference_penalty(b.shape[1])
     x = splu(a.tocsc()).solve(np.asarray(b.T @ rhs.reshape(len(rhs), -1)))
     return x.reshape((b.shape[1],) + rhs.shape[1:])
+
+
+def spd_solve(a: sp.spmatrix, rhs: np.ndarray) -> np.ndarray:
+    """Solve a x = rhs for a sparse symmetric positive definite ``a`` (normal equations with
+    a ridge): SuperLU in symmetric mode (minimum degree ordering of A + A^T, no pivoting),
+    about five times faster than the default column ordering on the tensor-product systems."""
+    lu = splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
+    return lu.solve(rhs)
 
 
 def _second_difference_penalty(n: int) -> sp.csc_matrix:
@@ -244,7 +257,7 @@ def fit_scattered(
     pen = _net_penalty(nu, nv)
     scale = a.diagonal().mean()
     a = (a + ridge * scale * pen + 1e-12 * scale * sp.identity(nu * nv)).tocsc()
-    ctrl = splu(a).solve(np.asarray(bw.T @ q))
+    ctrl = spd_solve(a, np.asarray(bw.T @ q))
     return NurbsSurface(knots_u, knots_v, ctrl.reshape(nu, nv, 3), np.ones((nu, nv)))
 
 
@@ -333,7 +346,8 @@ def insert_knots(surf: NurbsSurface, us: np.ndarray, vs: np.ndarray) -> NurbsSur
 
 
 def _split_spans(knots: np.ndarray, x: np.ndarray, min_width: float) -> np.ndarray:
-    """Midpoints of the knot spans holding any of x (spans wider than ``min_width``)."""
+    """Midpoints of the knot spans holding any of x (spans wider than ``min_width``, so
+    both halves are at least half of it)."""
     span = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
     span = np.unique(span)
     lo, hi = knots[span], knots[span + 1]
@@ -374,8 +388,9 @@ def local_interpolation(
     point_weights: np.ndarray | None = None,
     max_iter: int = 4,
     max_dw: float = 0.1,
-    min_span: float = 1e-3,
+    min_span: float | tuple[float, float] = 1e-3,
     max_ctrl: int = 400,
+    min_gain: float = 0.05,
 ) -> tuple[NurbsSurface, dict[str, Any]]:
     """Revised local interpolation (SPEC 4.5): move control vertices (weights fixed), then
     weights along the normal (vertices fixed), until every ``check`` point is within ``tol``
@@ -388,17 +403,42 @@ def local_interpolation(
     Each step solves the sparse, banded least-squares system with a tiny ridge; the
     construction error is the distance to the surface along ``normals`` at the foot point
     (re-projected after each step, since a weight change also reparametrizes the surface).
-    Reports the largest |dV| (µm) and |dw| against the start surface.
+    A pass that can insert no knot (the net is full) repeats the previous pass's system;
+    it is skipped when the previous pass lowered the largest check-point error by less than
+    ``min_gain`` x ``tol`` (on large scans such passes gain nm and cost seconds).
+    ``min_span`` (u, v) is the narrowest span a split may leave: no narrower than the data
+    spacing in that direction, or control points between scan lines lose their support
+    and swing. Reports the largest |dV| (µm) and |dw| against the start surface.
     """
+    min_u, min_v = (min_span, min_span) if np.isscalar(min_span) else min_span
     start = surf
     wts = np.ones(len(uv)) if point_weights is None else point_weights
     uv = np.array(uv, dtype=float)
 
-    def normal_error(s: NurbsSurface) -> np.ndarray:
-        uv[check] = s.closest(targets[check], uv[check], iterations=2)[0]
-        return np.einsum("ij,ij->i", targets - s.points(uv), normals)
+    def normal_error(s: NurbsSurface, rows: np.ndarray | None = None) -> np.ndarray:
+        """Errors along the normals after re-projecting the check points; with ``rows`` (a
+        mask of the points whose basis touches the changed control points) only those are
+        recomputed, the others keep ``en`` (the surface did not move there)."""
+        if rows is None:
+            sel = np.ones(len(uv), dtype=bool)
+            out = np.empty(len(uv))
+        else:
+            sel = rows
+            out = en.copy()
+        chk = sel & check
+        near = np.zeros(len(uv), dtype=bool)
+        near[sel] = ~chk[sel]
+        uv[chk], foot, _, _ = s.closest(targets[chk], uv[chk], iterations=2)
+        out[chk] = np.einsum("ij,ij->i", targets[chk] - foot, normals[chk])
+        out[near] = np.einsum("ij,ij->i", targets[near] - s.points(uv[near]), normals[near])
+        return out
 
     en = normal_error(surf)
+
+    def worst(e: np.ndarray) -> float:
+        return float(np.abs(e[check]).max()) if check.any() else 0.0
+
+    gain, last = np.inf, worst(en)
     it = 0
     for it in range(1, max_iter + 1):
         bad = check & (np.abs(en) > tol)
@@ -406,39 +446,52 @@ def local_interpolation(
             it -= 1
             break
         if it > 1:
-            us = _split_spans(surf.knots_u, uv[bad, 0], min_span)
-            vs = _split_spans(surf.knots_v, uv[bad, 1], min_span)
+            us = _split_spans(surf.knots_u, uv[bad, 0], 2.0 * min_u)
+            vs = _split_spans(surf.knots_v, uv[bad, 1], 2.0 * min_v)
             nu, nv = surf.shape
-            surf = insert_knots(surf, us if nu + len(us) <= max_ctrl else us[:0],
-                                vs if nv + len(vs) <= max_ctrl else vs[:0])
+            us = us if nu + len(us) <= max_ctrl else us[:0]
+            vs = vs if nv + len(vs) <= max_ctrl else vs[:0]
+            if not len(us) and not len(vs) and gain < min_gain * tol:
+                it -= 1
+                break
+            surf = insert_knots(surf, us, vs)
         nu, nv = surf.shape
         r = rational_basis(surf, uv)
         cols = np.unique(r[bad].indices)
         rc = r[:, cols]
+        rows = np.diff(rc.indptr) > 0  # the points this pass can move
         a = (rc.T @ _scale_rows(rc, wts)).tocsc()
-        mu = 1e-6 * a.diagonal().mean()
-        dv = splu((a + mu * sp.identity(len(cols))).tocsc()).solve(
-            np.asarray(rc.T @ ((wts * en)[:, None] * normals)))
+        mu = LOCAL_RIDGE * a.diagonal().mean()
+        dv = spd_solve(a + mu * sp.identity(len(cols)),
+                       np.asarray(rc.T @ ((wts * en)[:, None] * normals)))
         ctrl = surf.control.reshape(-1, 3).copy()
         ctrl[cols] += dv
         surf = surf.with_net(ctrl.reshape(nu, nv, 3))
-        en = normal_error(surf)
+        en = normal_error(surf, rows)
         # weights along the normal of the residual, vertices fixed; kept only if it helps
-        p = surf.points(uv)
-        coo = rc.tocoo()  # the basis of this pass (weights unchanged by dV)
-        coo.data = coo.data / surf.weights.ravel()[cols][coo.col]
-        vmp = surf.control.reshape(-1, 3)[cols][coo.col] - p[coo.row]
-        jac = sp.csr_matrix((coo.data * np.einsum("ij,ij->i", vmp, normals[coo.row]),
-                             (coo.row, coo.col)), shape=coo.shape)
+        # d P_i / d w_j = R_ij / w_j (V_j - P_i) along n_i, on the basis of this pass
+        # (weights unchanged by dV); per stored entry of rc (CSR), component by component
+        pn = np.zeros(len(uv))
+        pn[rows] = np.einsum("ij,ij->i", surf.points(uv[rows]), normals[rows])
+        cnt = np.diff(rc.indptr)
+        vc = surf.control.reshape(-1, 3)[cols]
+        col = rc.indices
+        vn = -np.repeat(pn, cnt)
+        for k in range(3):
+            vn += vc[col, k] * np.repeat(normals[:, k], cnt)
+        jac = sp.csr_matrix((rc.data / surf.weights.ravel()[cols][col] * vn, col, rc.indptr),
+                            shape=rc.shape)
         a = (jac.T @ _scale_rows(jac, wts)).tocsc()
         mu = 1e-6 * max(a.diagonal().mean(), 1e-300)
-        dw = splu((a + mu * sp.identity(len(cols))).tocsc()).solve(jac.T @ (wts * en))
+        dw = spd_solve(a + mu * sp.identity(len(cols)), jac.T @ (wts * en))
         weights = surf.weights.ravel().copy()
         weights[cols] = np.clip(weights[cols] + np.clip(dw, -max_dw, max_dw), 0.2, 5.0)
         trial = surf.with_net(surf.control, weights.reshape(nu, nv))
-        en_trial = normal_error(trial)
+        en_trial = normal_error(trial, rows)
         if np.sum(wts * en_trial**2) < np.sum(wts * en**2):
             surf, en = trial, en_trial
+        err = worst(en)
+        gain, last = last - err, err
     ref = insert_knots(start, _added_knots(start.knots_u, surf.knots_u),
                        _added_knots(start.knots_v, surf.knots_v))
     err = np.abs(en)

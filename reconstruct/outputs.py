@@ -128,14 +128,22 @@ def _plots(result: Result, out: Path) -> dict[str, Path]:
 
     val = result.validation
     if val:
-        fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+        fig, ax = plt.subplots(figsize=(8, 4.6), layout="constrained")
         k = np.arange(len(val["normal_mesh"]))
-        ax.plot(k, np.abs(val["normal_mesh"]) * UM, ".-", label="baseline (area-weighted)")
-        ax.plot(k, np.abs(val["normal_model"]) * UM, ".-", label="toothscan (NURBS)")
+        inside = np.asarray(val.get("inside", np.ones(len(k), dtype=bool)), dtype=bool)
+        for key, label, colour in (("normal_mesh", "baseline (area-weighted)", "C0"),
+                                   ("normal_model", "toothscan (NURBS)", "C1")):
+            e = np.maximum(np.abs(val[key]) * UM, 1e-3)
+            ax.plot(k, np.where(inside, e, np.nan), ".-", color=colour, label=label)
+            if not inside.all():
+                ax.plot(k[~inside], e[~inside], "x", color=colour,
+                        label=f"{label.split()[0]}, outside (not in the table)")
+        ax.set_yscale("log")
         ax.set_xlabel("validation point")
         ax.set_ylabel("normal distance to model, µm")
-        ax.legend()
-        ax.set_title("error at the validation lines")
+        fig.legend(fontsize="small", loc="outside lower center", ncols=2)
+        ax.set_title(f"error at the validation lines: {int(inside.sum())} points inside the "
+                     f"measured area, {int((~inside).sum())} outside")
         files["errors_png"] = out / "errors.png"
         fig.savefig(files["errors_png"], dpi=110)
         plt.close(fig)
@@ -144,7 +152,8 @@ def _plots(result: Result, out: Path) -> dict[str, Path]:
 
 def _report(result: Result, summary: dict, files: dict[str, Path], path: Path) -> None:
     keys = ["points", "meshes", "time_s", "area_ratio", "mean_de_um", "max_de_um",
-            "mean_normal_um", "max_normal_um", "mean_true_um", "max_true_um"]
+            "mean_normal_um", "max_normal_um", "mean_true_um", "max_true_um",
+            "validation_points", "validation_outside"]
     rows = []
     for key in keys:
         if key not in summary["baseline"] and key not in summary["toothscan"]:

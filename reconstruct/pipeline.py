@@ -28,6 +28,7 @@ from reconstruct.deviations import (
     split_form,
 )
 from reconstruct.mesh import (
+    beyond_boundary,
     closest_points_on_mesh,
     face_geometry,
     inertia_normals,
@@ -51,6 +52,7 @@ ERROR_KEYS = ("mean_de_um", "max_de_um", "mean_normal_um", "max_normal_um")
 MAX_TILT = 0.01  # rad: largest refinement of a nominal normal by the mesh normal
 NOMINAL_MAX_CTRL = 64  # initial net per direction of the nominal-parameter fit
 PRIOR_RIDGE = 1e-2  # smoothness of the deviation from the nominal prior (relative)
+OUTSIDE_FRACTION = 0.01  # validation points further beyond the mesh boundary (x median edge)
 
 
 @dataclass
@@ -378,8 +380,20 @@ def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmenta
         nr = np.concatenate([nr] + [comp.normals[g].mean(axis=1) for g in groups])
         w = np.concatenate([w, np.full(len(dense_uv), 0.25)])
         check = np.concatenate([check, np.zeros(len(dense_uv), dtype=bool)])
-    model, info = local_interpolation(model, uv_t, tg, nr, tol, check, w, max_ctrl=max_ctrl)
+    model, info = local_interpolation(model, uv_t, tg, nr, tol, check, w, max_ctrl=max_ctrl,
+                                      min_span=data_spacing(uv, faces))
     return model, info, dense_uv
+
+
+def data_spacing(uv: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
+    """Median parameter spacing of the measured points along u (within a line) and along v
+    (between lines), from the mesh edges: the finest knot spans the data can support."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    d = np.abs(uv[e[:, 1]] - uv[e[:, 0]])
+    along_u = d[:, 0] >= d[:, 1]
+    du = float(np.median(d[along_u, 0])) if along_u.any() else 1e-3
+    dv = float(np.median(d[~along_u, 1])) if (~along_u).any() else 1e-3
+    return max(du, 1e-6), max(dv, 1e-6)
 
 
 def compensate_validation(val: Scan, probe_radius: float, model: NurbsSurface,
@@ -392,9 +406,29 @@ def compensate_validation(val: Scan, probe_radius: float, model: NurbsSurface,
     return val.centres - probe_radius * n
 
 
-def _stats(x: np.ndarray) -> tuple[float, float]:
+def _stats(x: np.ndarray) -> tuple[float | None, float | None]:
+    """Mean and max of |x| in µm (None for no points)."""
+    if not len(x):
+        return None, None
     x = np.abs(x) * UM
     return float(x.mean()), float(x.max())
+
+
+def measured_area_mask(comp: Compensated, points: np.ndarray, foot: np.ndarray,
+                       face: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which ``points`` lie inside the area the build lines cover, and how far (mm) beyond it
+    the others lie.
+
+    A point is outside when its closest point on the measured mesh lies on the mesh boundary
+    (a boundary edge or vertex) and the point lies more than ``OUTSIDE_FRACTION`` of the
+    median mesh edge beyond it in the tangent plane: the baseline (and the model) would be
+    extrapolated there, not interpolated. Points at the boundary within that margin count
+    as inside (validation lines end where their neighbours do).
+    """
+    beyond = beyond_boundary(comp.points, comp.faces, points, foot, face, bary)
+    f = comp.faces
+    edge = np.linalg.norm(comp.points[f] - comp.points[np.roll(f, 1, axis=1)], axis=2)
+    return beyond <= OUTSIDE_FRACTION * float(np.median(edge)), beyond
 
 
 def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray] | None,
@@ -404,7 +438,10 @@ def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray
     Δe = | |p| - |p'| | (origin dependent), the normal distance from the validation point p'
     to each model, and, when ``truth`` (signed distance to the true flank, mm) is given, the
     error of each model against the true flank at the validation feet and over a dense
-    sample of the model.
+    sample of the model. Means and maxima at the validation points are taken over the
+    points inside the measured area (:func:`measured_area_mask`); ``validation_points`` and
+    ``validation_outside`` count the points used and left out. ``result.validation`` keeps
+    the per-point values of every point with the ``inside`` mask.
     """
     comp, model = result.comp, result.model
     tree = cKDTree(comp.points)
@@ -412,21 +449,26 @@ def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray
     pv = compensate_validation(val, result.probe_radius, model, result.uv[near], flank)
     _, near = tree.query(pv)
     uv_f, foot, _, dist = model.closest(pv, result.uv[near])
-    q, dq, _, _ = closest_points_on_mesh(comp.points, comp.faces, pv)
+    q, dq, fq, bary = closest_points_on_mesh(comp.points, comp.faces, pv)
+    inside, beyond = measured_area_mask(comp, pv, q, fq, bary)
     de_t = np.linalg.norm(foot, axis=1) - np.linalg.norm(pv, axis=1)
     de_b = np.linalg.norm(q, axis=1) - np.linalg.norm(pv, axis=1)
-    out = {"baseline": {}, "toothscan": {}}
+    counts = {"validation_points": int(inside.sum()),
+              "validation_outside": int((~inside).sum())}
+    out = {"baseline": dict(counts), "toothscan": dict(counts)}
     for key, de, ne in (("baseline", de_b, dq), ("toothscan", de_t, dist)):
-        m, x = _stats(de)
+        m, x = _stats(de[inside])
         out[key].update(mean_de_um=m, max_de_um=x)
-        m, x = _stats(ne)
+        m, x = _stats(ne[inside])
         out[key].update(mean_normal_um=m, max_normal_um=x)
     result.validation = {"points": pv, "foot_model": foot, "foot_mesh": q,
                          "normal_model": dist, "normal_mesh": dq, "de_model": de_t,
-                         "de_mesh": de_b}
+                         "de_mesh": de_b, "inside": inside, "beyond_mm": beyond}
     if truth is not None:
         for key, pts in (("baseline", q), ("toothscan", foot)):
-            m, x = _stats(truth(pts))
+            err = truth(pts)
+            result.validation[f"true_{'mesh' if key == 'baseline' else 'model'}"] = err
+            m, x = _stats(err[inside])
             out[key].update(mean_true_um=m, max_true_um=x)
         f = comp.faces
         a, b, c = comp.points[f[:, 0]], comp.points[f[:, 1]], comp.points[f[:, 2]]
@@ -459,7 +501,7 @@ def reconstruct(
         toothscan.update(metrics["toothscan"])
     else:  # no validation lines: the error columns are unknown (null in summary.json)
         for row in (baseline, toothscan):
-            row.update(dict.fromkeys(ERROR_KEYS))
+            row.update(dict.fromkeys(ERROR_KEYS), validation_points=0, validation_outside=0)
     result.summary = {"baseline": baseline, "toothscan": toothscan, **result.summary,
                       "probe_radius_mm": probe_radius}
     return result

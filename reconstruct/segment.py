@@ -106,11 +106,17 @@ def noise_sigma(d: np.ndarray, offsets: np.ndarray) -> float:
 
 
 def _basis(st: np.ndarray, quadratic: bool) -> np.ndarray:
+    """Columns 1, s, t (and s^2, s t, t^2), C-contiguous (N, 3 or 6)."""
     s, t = st[:, 0], st[:, 1]
-    cols = [np.ones_like(s), s, t]
+    out = np.empty((len(s), 6 if quadratic else 3))
+    out[:, 0] = 1.0
+    out[:, 1] = s
+    out[:, 2] = t
     if quadratic:
-        cols += [s * s, s * t, t * t]
-    return np.stack(cols, axis=1)
+        np.multiply(s, s, out=out[:, 3])
+        np.multiply(s, t, out=out[:, 4])
+        np.multiply(t, t, out=out[:, 5])
+    return out
 
 
 class _Reference:
@@ -131,7 +137,10 @@ class _Reference:
         return (st - self.centre) / self.scale
 
     def add(self, st: np.ndarray, d: np.ndarray) -> None:
-        a = _basis(self._x(st), True)
+        self.add_basis(_basis(self._x(st), True), d)
+
+    def add_basis(self, a: np.ndarray, d: np.ndarray) -> None:
+        """Add points given by their quadratic basis rows ``a`` (_basis of _x) and d."""
         self.ata += a.T @ a
         self.atb += a.T @ d
         self.btb += float(d @ d)
@@ -169,11 +178,17 @@ class _Reference:
         return _basis(self._x(st), True) @ self.coef
 
     def normal(self, st: np.ndarray) -> np.ndarray:
-        x = self._x(st)
+        return self.normal_x(self._x(st))
+
+    def normal_x(self, x: np.ndarray) -> np.ndarray:
+        """Unit normals of the reference at scaled coordinates x = _x(st)."""
         c = self.coef
         gs = (c[1] + 2 * c[3] * x[:, 0] + c[4] * x[:, 1]) / self.scale
         gt = (c[2] + c[4] * x[:, 0] + 2 * c[5] * x[:, 1]) / self.scale
-        n = np.stack([-gs, -gt, np.ones_like(gs)], axis=1)
+        n = np.empty((len(gs), 3))
+        np.negative(gs, out=n[:, 0])
+        np.negative(gt, out=n[:, 1])
+        n[:, 2] = 1.0
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
@@ -220,6 +235,11 @@ def segment_improved(
     refs: list[_Reference] = []
     centre, scale = st.mean(axis=0), float(np.ptp(st, axis=0).max()) or 1.0
     fcen = st[faces].mean(axis=1)
+    # every reference shares centre and scale: the scaled coordinates of the vertices and
+    # triangle centres and the vertices' basis rows are computed once
+    xv = (st - centre) / scale
+    bv = _basis(xv, True)
+    xf = (fcen - centre) / scale
     n_tried = 0
     for seed in seeds:
         if labels[seed] >= 0 or tried[seed]:
@@ -234,28 +254,30 @@ def segment_improved(
         labels[seed] = region
         vs = faces[seed]
         in_v[vs] = True
-        ref.add(st[vs], d[vs])
+        ref.add_basis(bv[vs], d[vs])
         frontier = np.array([seed])
         while len(frontier):
-            cand = np.unique(nb[frontier].ravel())
+            cand = nb[frontier].ravel()
             cand = cand[cand >= 0]
             cand = cand[labels[cand] < 0]
             if not len(cand):
                 break
-            ok = _angles(nrm[cand], ref.normal(fcen[cand])) <= angle
+            cand = np.unique(cand)
+            ok = _angles(nrm[cand], ref.normal_x(xf[cand])) <= angle
             fv = faces[cand]
-            res = np.abs(d[fv] - ref.value(st[fv].reshape(-1, 2)).reshape(-1, 3))
-            ok &= res.mean(axis=1) <= dist
+            res = np.abs(d[fv] - (bv[fv.ravel()] @ ref.coef).reshape(-1, 3))
+            ok &= (res[:, 0] + res[:, 1] + res[:, 2]) / 3 <= dist
             frontier = cand[ok]
             if not len(frontier):
                 break
             labels[frontier] = region
             members.append(frontier)
-            new_v = np.unique(faces[frontier].ravel())
+            new_v = faces[frontier].ravel()
             new_v = new_v[~in_v[new_v]]
-            in_v[new_v] = True
             if len(new_v):
-                ref.add(st[new_v], d[new_v])
+                new_v = np.unique(new_v)
+                in_v[new_v] = True
+                ref.add_basis(bv[new_v], d[new_v])
         tris = np.concatenate(members)
         if len(tris) < min_region:
             labels[tris] = -1

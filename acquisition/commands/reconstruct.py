@@ -63,6 +63,8 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
         click.echo(f"normal error at validation: baseline "
                    f"{s['baseline']['mean_normal_um']:.2f} / {s['baseline']['max_normal_um']:.2f}"
                    f" µm, toothscan {s['toothscan']['mean_normal_um']:.2f} / "
-                   f"{s['toothscan']['max_normal_um']:.2f} µm (mean / max)")
+                   f"{s['toothscan']['max_normal_um']:.2f} µm (mean / max over "
+                   f"{s['toothscan']['validation_points']} points; "
+                   f"{s['toothscan']['validation_outside']} outside the measured area left out)")
     if step and "step" not in files:
         click.echo("model.step skipped: cadquery-ocp is not installed", err=True)

@@ -7,6 +7,8 @@ import pytest
 
 from reconstruct.mesh import (
     _min_angle,
+    beyond_boundary,
+    boundary_edges,
     closest_points_on_mesh,
     face_geometry,
     inertia_normals,
@@ -100,6 +102,20 @@ def test_closest_points_on_mesh_barycentric():
     assert np.allclose(foot, expect, atol=1e-12)
     assert np.allclose(dist, np.abs((q - pts[0]) @ plane_n))
     assert np.allclose((bary[:, :, None] * pts[faces[face]]).sum(axis=1), foot)
+
+
+def test_beyond_boundary():
+    """Over the mesh (inner triangle, inner edge, inner vertex, just above the boundary): 0;
+    beyond a boundary edge or corner: the distance in the tangent plane."""
+    x, y = np.meshgrid(np.linspace(0, 10, 11), np.linspace(0, 8, 5))
+    pts = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    faces = triangulate_lines(pts, _grid_offsets(5, 11))
+    assert len(boundary_edges(faces)) == 2 * (10 + 4)
+    q = np.array([[3.3, 2.7, 1.0], [3.0, 2.5, 0.5], [3.0, 2.0, -0.5], [0.0, 4.0, 0.3],
+                  [-0.25, 4.0, 0.1], [5.5, 8.5, -0.2], [-0.3, -0.4, 0.0]])
+    foot, _, face, bary = closest_points_on_mesh(pts, faces, q)
+    beyond = beyond_boundary(pts, faces, q, foot, face, bary)
+    assert np.allclose(beyond, [0, 0, 0, 0, 0.25, 0.5, 0.5], atol=1e-12)
 
 
 def test_real_contact_line_strips(hypoid):

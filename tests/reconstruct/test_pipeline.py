@@ -10,7 +10,7 @@ import pytest
 from geometry.errors import BadInput
 from reconstruct.deviations import FORM_TERMS, split_form
 from reconstruct.outputs import write_outputs
-from reconstruct.pipeline import Options, build_surface, compensate, reconstruct
+from reconstruct.pipeline import Options, build_surface, compensate, evaluate, reconstruct
 from reconstruct.scan import Scan
 from reconstruct.synthetic import SyntheticFlank
 from tests.reconstruct.test_nurbs import reference_point
@@ -78,6 +78,38 @@ def test_toothscan_beats_baseline_and_meets_tolerance(worn):
     assert s["toothscan"]["points"] > s["baseline"]["points"]
 
 
+def test_validation_points_outside_the_measured_area_are_left_out(worn):
+    """Validation lines that run 1 mm past the build lines' ends (profile +-1.1 against
+    +-0.9): the points beyond the mesh boundary are counted and left out of the table, and
+    the table over the rest equals the table of the inside points alone."""
+    build, _ = _scans(worn)
+    res = build_surface(build, 1.0, worn)
+    p = np.linspace(-1.1, 1.1, 45)
+    f = np.linspace(-0.6, 0.6, 4)[:, None] + 0.05 + 0.03 * p
+    val = worn.scan(f, np.broadcast_to(p, f.shape), 1.0, sigma=3e-4, seed=101)
+    out = evaluate(res, val, worn.true_distance, worn)
+    inside = res.validation["inside"]
+    beyond = np.tile(np.abs(p) > 0.9 + 1e-9, 4)
+    assert np.array_equal(~inside, beyond)
+    for key in ("baseline", "toothscan"):
+        assert out[key]["validation_outside"] == 4 * 8
+        assert out[key]["validation_points"] == 4 * 37
+    # extrapolated: hundreds of µm for the baseline, kept per point but not in the table
+    assert np.abs(res.validation["normal_mesh"][~inside]).max() > 0.2
+    assert out["baseline"]["max_normal_um"] < 10.0
+    keep = ~beyond
+    sub = Scan.from_arrays(val.centres[keep], np.repeat(np.arange(4), 45)[keep],
+                           np.tile(np.arange(45), 4)[keep], val.normals[keep],
+                           source="synthetic", min_lines=1)
+    ref = evaluate(res, sub, worn.true_distance, worn)
+    assert res.validation["inside"].all()
+    for key in ("baseline", "toothscan"):
+        assert ref[key]["validation_outside"] == 0
+        for k in ("mean_de_um", "max_de_um", "mean_normal_um", "max_normal_um",
+                  "mean_true_um", "max_true_um"):
+            assert out[key][k] == pytest.approx(ref[key][k], rel=1e-9, abs=1e-9)
+
+
 def test_without_design_uses_best_fit_reference(worn):
     build, val = _scans(worn, normals=False)
     res = reconstruct(build, 1.0, None, val)
@@ -131,3 +163,22 @@ def test_lines_of_unequal_length(worn, with_flank):
     s = res.summary
     assert s["parametrization"] == ("nominal" if with_flank else "chord")
     assert s["toothscan"]["mean_true_um"] < 0.4 < s["baseline"]["mean_true_um"]
+
+
+def test_dense_scans_keep_the_model_on_the_flank_between_lines() -> None:
+    """Many points per line, few lines: knot spans must not get narrower than the line
+    spacing and unsupported control points must not swing (once up to 300 µm off)."""
+    from reconstruct.pipeline import reconstruct as run
+    from reconstruct.synthetic import Patch, SyntheticFlank
+
+    flank = SyntheticFlank(form={"pressure_angle": 3e-3, "lengthwise_crowning": -4e-3},
+                           patches=[Patch(0.35, -0.4, 0.45, 0.45, 0.008, edge=0.3),
+                                    Patch(-0.45, 0.45, 0.35, 0.4, 0.006, edge=0.3)])
+    f, p = flank.lines(60, 300)
+    res = run(flank.scan(f, p, 1.0, sigma=3e-4, seed=1), 1.0, flank)
+    g = np.linspace(0.02, 0.98, 151)
+    uu, vv = np.meshgrid(g, g, indexing="ij")
+    pts = res.model.points(np.column_stack([uu.ravel(), vv.ravel()]))
+    err_um = np.abs(flank.true_distance(pts)) * 1e3
+    assert err_um.max() < 3.0
+    assert res.summary["local_interpolation"]["max_dV_um"] < 50.0
