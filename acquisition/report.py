@@ -38,6 +38,8 @@ ROWS = [
     ("max_normal_um", "Maximum normal error / µm"),
     ("mean_true_um", "Average error vs true flank / µm"),
     ("max_true_um", "Maximum error vs true flank / µm"),
+    ("validation_points", "Validation points used"),
+    ("validation_outside", "Validation points outside the measured area"),
 ]
 
 

@@ -8,6 +8,7 @@ attempt's samples are kept; ``attempts.status`` marks the committed attempt of e
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import socket
@@ -107,6 +108,42 @@ CREATE TABLE faults (
     PRIMARY KEY (run, ord)
 ) WITHOUT ROWID;
 """
+
+_PACKED = ("point", "normal", "probe_centre", "face", "profile")
+
+
+def pack_plan(plan: dict[str, Any]) -> str:
+    """The plan as stored in ``runs.plan``: plan JSON whose target arrays are packed as
+    base64 little-endian float64 (bit-exact; JSON float text of a 17 x 31 plan costs ~5 ms,
+    which is most of what the store adds to a delay-free scan)."""
+    lines = []
+    for line in plan["lines"]:
+        packed = {k: v for k, v in line.items() if k != "targets"}
+        targets = line["targets"]
+        packed["packed_targets"] = {
+            key: base64.b64encode(np.asarray([t[key] for t in targets], "<f8").tobytes()
+                                  ).decode("ascii") for key in _PACKED}
+        packed["n_targets"] = len(targets)
+        lines.append(packed)
+    return json.dumps({**plan, "lines": lines}, separators=(",", ":"))
+
+
+def unpack_plan(text: str) -> dict[str, Any]:
+    """The plan dict (docs/plan-format.md) from ``runs.plan`` (packed or plain JSON)."""
+    plan = json.loads(text)
+    for line in plan["lines"]:
+        packed = line.pop("packed_targets", None)
+        if packed is None:
+            continue
+        n = line.pop("n_targets")
+        cols = {key: np.frombuffer(base64.b64decode(packed[key]), "<f8") for key in _PACKED}
+        vec = {key: cols[key].reshape(n, 3).tolist() for key in _PACKED[:3]}
+        line["targets"] = [
+            {"point": p, "normal": nv, "probe_centre": c, "face": f, "profile": q}
+            for p, nv, c, f, q in zip(vec["point"], vec["normal"], vec["probe_centre"],
+                                      cols["face"].tolist(), cols["profile"].tolist(),
+                                      strict=True)]
+    return plan
 
 
 @dataclass
@@ -254,7 +291,7 @@ class RunStore:
             run = self._db.execute(
                 "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius, operator,"
                 " part, status) VALUES (?,?,?,?,?,?,?, 'running')",
-                (doc["run_id"], doc["time"], None if doc["plan"] is None else json.dumps(
+                (doc["run_id"], doc["time"], None if doc["plan"] is None else pack_plan(
                     doc["plan"]), doc["design_hash"], doc["probe_radius"], doc["operator"],
                  json.dumps(doc["part"])),
             ).lastrowid
@@ -441,7 +478,7 @@ class RunStore:
         summary = next(r for r in self.runs() if r["run_id"] == run_id)
         plan, design_hash, radius = self._query(
             "SELECT plan, design_hash, probe_radius FROM runs WHERE id=?", (run,))[0]
-        summary["plan"] = None if plan is None else json.loads(plan)
+        summary["plan"] = None if plan is None else unpack_plan(plan)
         summary["design_hash"] = design_hash
         summary["probe_radius"] = radius
         summary["sessions"] = [
@@ -532,7 +569,7 @@ class RunStore:
         for row in self._query("SELECT ord, line_id, kind, command, detail, action, time FROM "
                                "faults WHERE run=?", (run,)):
             events.append((row[0], "fault", row))
-        plan_dict = None if plan is None else json.loads(plan)
+        plan_dict = None if plan is None else unpack_plan(plan)
         for _, kind, row in sorted(events, key=lambda e: e[0]):
             if kind == "start":
                 yield "start", {"run_id": run_id, "time": row[2], "plan": plan_dict,
