@@ -46,6 +46,76 @@ def describe_machine() -> list[str]:
     ]
 
 
+def read_tables(path: Path) -> list[tuple[list[str], list[list[str]]]]:
+    """Markdown tables of one result file: (header, rows) each."""
+    tables: list[tuple[list[str], list[list[str]]]] = []
+    block: list[list[str]] = []
+    for line in [*path.read_text().splitlines(), ""]:
+        if line.startswith("|"):
+            block.append([c.strip() for c in line.strip().strip("|").split("|")])
+        elif block:
+            if len(block) > 2:
+                tables.append((block[0], block[2:]))
+            block = []
+    return tables
+
+
+def cell(name: str, row: dict[str, str], column: str) -> str:
+    """The cell of the first row (in any table of out/NAME.md) matching ``row``, or '?'."""
+    path = OUT / f"{name}.md"
+    if not path.exists():
+        return "?"
+    for header, rows in read_tables(path):
+        if column not in header or not all(k in header for k in row):
+            continue
+        for r in rows:
+            if all(r[header.index(k)].startswith(v) for k, v in row.items()):
+                return r[header.index(column)]
+    return "?"
+
+
+# goal, where the figure stands (result file, row, column)
+GOALS = [
+    ("17 x 31 contact-line plan < 0.5 s (hypoid 6x37)", "geometry",
+     {"design": "hypoid", "what": "contact-line plan"}, "time"),
+    ("10^6 flank points < 5 s (Formate gear)", "geometry",
+     {"design": "hypoid", "size": "1,000,000"}, "time"),
+    ("10^6 flank points < 5 s (generated gear)", "geometry",
+     {"design": "spiral", "size": "1,000,000"}, "time"),
+    ("serial: >= 80 % of line bytes are sample payload (115200 baud)", "transport",
+     {"measure": "measured"}, "value"),
+    ("serial: the driver keeps up with the paced line (line use)", "transport",
+     {"transport": "serial, pty, paced"}, "line use"),
+    (">= 5,000 samples/s over Modbus TCP (streaming)", "transport",
+     {"transport": "Modbus TCP"}, "stream samples/s"),
+    ("Modbus TCP end to end (incl. the simulator's own contact computation)", "transport",
+     {"transport": "Modbus TCP"}, "end-to-end samples/s"),
+    ("engine + store add < 5 % (direct: recorded batches replayed)", "acquisition",
+     {"measurement": "engine + store alone"}, "goal"),
+    ("engine + store add < 5 % (difference of two scans)", "acquisition",
+     {"measurement": "added by engine + store (NORMAL"}, "wall"),
+    ("store >= 100,000 samples/s", "acquisition", {"measurement": "store write rate"}, "rate"),
+    ("reconstruction, paper scale 17 x 31 < 0.2 s", "reconstruct_speed",
+     {"points": "527"}, "time s"),
+    ("reconstruction, 10^5 points < 5 s", "reconstruct_speed", {"points": "100,000"}, "time s"),
+    ("reconstruction, 10^6 points < 60 s", "reconstruct_speed", {"points": "1,000,000"},
+     "time s"),
+    ("reconstruction, 10^6 points < 4 GB (peak RSS, GB)", "reconstruct_speed",
+     {"points": "1,000,000"}, "peak RSS GB"),
+    ("severe: mean normal error at validation lines <= 0.7 µm", "reconstruct_accuracy",
+     {"scenario": "severe", "method": "toothscan"}, "mean normal"),
+    ("severe: max normal error at validation lines <= 2 µm", "reconstruct_accuracy",
+     {"scenario": "severe", "method": "toothscan"}, "max normal"),
+]
+
+
+def goals_table() -> list[str]:
+    rows = ["| goal | measured | table |", "|---|---|---|"]
+    for goal, name, row, column in GOALS:
+        rows.append(f"| {goal} | {cell(name, row, column)} | {name} |")
+    return rows
+
+
 def main(names: list[str]) -> int:
     scripts = sorted(HERE.glob("bench_*.py"))
     if names:
@@ -63,7 +133,7 @@ def main(names: list[str]) -> int:
         status.append(f"| {script.name} | {ok} | {time.perf_counter() - start:.0f} s |")
     parts = ["# Benchmark results", "", "Written by `make bench` (benchmarks/run_all.py).", "",
              *describe_machine(), "", "| benchmark | status | wall time |", "|---|---|---|",
-             *status, ""]
+             *status, "", "## Goals", "", *goals_table(), ""]
     for table in sorted(OUT.glob("*.md")):
         parts += [table.read_text(), ""]
     (HERE / "RESULTS.md").write_text("\n".join(parts))
