@@ -81,3 +81,15 @@ def check_against_record(sim: SimInstrument, line_id: int, batches, m: int) -> N
     assert [r[0] for r in rec] == seq.tolist()
     assert [r[2] for r in rec] == idx.tolist()
     np.testing.assert_allclose(xyz, np.array([r[3] for r in rec]), atol=5.1e-7, rtol=0)
+
+
+@pytest.fixture
+def run_lines(line_targets, check_record):
+    """run_lines(inst, sim, lines): scan each line and check it against the record."""
+
+    def run(inst, sim, lines, m=40):
+        for k in lines:
+            c, n = line_targets(k, m)
+            check_record(sim, k, list(inst.scan_line(k, c, n)), m)
+
+    return run

@@ -23,16 +23,6 @@ def url_for(srv, kind: str) -> str:
     return f"modbus+rtu://{srv.add_modbus_rtu('pty')}?baud=115200&unit=1"
 
 
-@pytest.fixture
-def run_lines(line_targets, check_record):
-    def run(inst, sim, lines, m=40):
-        for k in lines:
-            c, n = line_targets(k, m)
-            check_record(sim, k, list(inst.scan_line(k, c, n)), m)
-
-    return run
-
-
 @pytest.mark.parametrize("kind", ["tcp", "rtu-socket", "rtu-pty"])
 def test_every_command_over_modbus(kind, make_sim, servers, line_targets, run_lines):
     sim = make_sim()

@@ -17,18 +17,6 @@ from drivers.instrument import InstrumentAborted, InstrumentAlarm
 from simulator.instrument import Timing
 
 
-@pytest.fixture
-def run_lines(line_targets, check_record):
-    """run_lines(inst, sim, lines): scan each line and check it against the record."""
-
-    def run(inst, sim, lines, m=40):
-        for k in lines:
-            c, n = line_targets(k, m)
-            check_record(sim, k, list(inst.scan_line(k, c, n)), m)
-
-    return run
-
-
 @pytest.mark.parametrize("where", ["pty", "socket://127.0.0.1:0"])
 def test_every_command_over_a_real_transport(where, make_sim, servers, line_targets,
                                              run_lines):

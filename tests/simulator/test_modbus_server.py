@@ -3,7 +3,6 @@ as docs/modbus-map.md says, faults applied in the server, ports released on stop
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import socket
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ptys import ptys_held
 from pymodbus.client import ModbusTcpClient
 
 from geometry.design import load_design
@@ -155,27 +155,16 @@ def test_drop_and_delay_faults_are_applied_in_the_server(design):
     assert answered == 12 - faults.fired["drop"]
 
 
-def _ptys_held() -> int:
-    held = 0
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        held += target == "/dev/ptmx" or target.startswith("/dev/pts/")
-    return held
-
-
 def test_stop_releases_the_tcp_and_rtu_ports_and_ptys(sim):
-    before = _ptys_held()
+    before = ptys_held()
     srv = SimServers(sim, pacing=False)
     tcp = srv.add_modbus_tcp("127.0.0.1:0")
     rtu = srv.add_modbus_rtu("socket://127.0.0.1:0")
     pty = srv.add_modbus_rtu("pty")
-    assert Path(pty).exists() and _ptys_held() >= before + 4
+    assert Path(pty).exists() and ptys_held() >= before + 4
     srv.stop()
     for endpoint in (tcp, rtu.removeprefix("socket://")):
         host, port = endpoint.rsplit(":", 1)
         with socket.create_server((host, int(port))):  # the port is free again
             pass
-    assert _ptys_held() == before
+    assert ptys_held() == before

@@ -3,7 +3,6 @@ replies, the reply cache, error replies, pacing, faults, and a clean stop mid-sc
 
 from __future__ import annotations
 
-import os
 import socket
 import threading
 import time
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
+from ptys import ptys_held
 
 from drivers import serial_codec as sc
 from geometry.design import load_design
@@ -43,18 +43,6 @@ def targets(design):
 def make_sim(design, faults: str = "", **timing) -> SimInstrument:
     return SimInstrument(design, seed=1, faults=FaultConfig.parse(faults, seed=1),
                          timing=Timing(**({"accel": None} | timing)))
-
-
-def _ptys_held() -> int:
-    """Pseudo-terminal fds (masters via /dev/ptmx, slaves /dev/pts/N) this process holds."""
-    held = 0
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        held += target == "/dev/ptmx" or target.startswith("/dev/pts/")
-    return held
 
 
 class Port:
@@ -205,7 +193,7 @@ def test_tcp_disconnect_fault_closes_the_connection(design):
 
 def test_stop_mid_scan_releases_pty_port_and_threads(design, targets):
     sim = make_sim(design, sample_rate=20.0, scan_speed=1e3, axis_speed=1e6, accel=1.0)
-    ptys_before = _ptys_held()
+    ptys_before = ptys_held()
     srv = SimServers(sim, pacing=True)
     path = srv.add_serial("pty")
     tcp = srv.add_serial("socket://127.0.0.1:0").removeprefix("socket://")
@@ -224,7 +212,7 @@ def test_stop_mid_scan_releases_pty_port_and_threads(design, targets):
     srv.stop()
     assert time.monotonic() - t0 < 3
     port.close()
-    assert _ptys_held() == ptys_before  # the master and slave fds are closed
+    assert ptys_held() == ptys_before  # the master and slave fds are closed
     host, p = tcp.split(":")
     with socket.create_server((host, int(p))):
         pass
