@@ -137,7 +137,7 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
         built = rebuild(store, run.run_id, design=design)
         diff = model_difference(live.result.model, built.result.model)
         add_ground_truth(built.result, live.scan(validation=True), sim, flank)
-        files = write_run_report(store, built, out)
+        files = write_run_report(built, out)
     clock["offline_s"] = time.perf_counter() - t2
     files["db"], files["jsonl"], files["plan"] = db, out / "run.jsonl", out / "plan.json"
     clock["total_s"] = time.perf_counter() - t0

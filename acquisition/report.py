@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 from acquisition.rebuild import Rebuilt
-from acquisition.store import RunStore
 from geometry.plan import ScanPlan
 
 # The papers' Table 4 after 5000 km (area-weighted interpolation, their method).
@@ -68,29 +67,7 @@ def comparison_rows(summary: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
-def line_timings(store: RunStore, run_id: str) -> list[dict[str, Any]]:
-    """Per attempt: line id, attempt, start time, duration s, samples, from the stored run."""
-    open_lines: dict[tuple[int, int], dict[str, Any]] = {}
-    out = []
-    for name, doc in store.replay(run_id):
-        if name == "line_start":
-            key = (doc["line_id"], doc.get("attempt", 1))
-            open_lines[key] = {"line_id": doc["line_id"], "attempt": key[1],
-                               "start": doc["time"], "samples": 0, "status": "interrupted"}
-            out.append(open_lines[key])
-        elif name == "samples":
-            entry = open_lines.get((doc["line_id"], doc.get("attempt", 1)))
-            if entry is not None:
-                entry["samples"] += len(doc["index"])
-        elif name == "line_end":
-            entry = open_lines.get((doc["line_id"], doc.get("attempt", 1)))
-            if entry is not None:
-                entry["duration"] = doc["time"] - entry["start"]
-                entry["status"] = "committed"
-    return out
-
-
-def write_run_report(store: RunStore, built: Rebuilt, out_dir: str | Path) -> dict[str, Path]:
+def write_run_report(built: Rebuilt, out_dir: str | Path) -> dict[str, Path]:
     """Reconstruction outputs plus the run report (report.html) in ``out_dir``."""
     from reconstruct.outputs import write_json, write_outputs
 
@@ -103,12 +80,10 @@ def write_run_report(store: RunStore, built: Rebuilt, out_dir: str | Path) -> di
 
         files["plan_png"] = out / "plan.png"
         plot_plan(plan, built.design, files["plan_png"])
-    timings = line_timings(store, built.run_id)
     files["run"] = out / "run.json"
-    write_json(files["run"], {"run": {k: v for k, v in info.items() if k != "plan"},
-                              "timings": timings})
+    write_json(files["run"], {k: v for k, v in info.items() if k != "plan"})
     files["report"] = out / "report.html"
-    files["report"].write_text(_html(built, plan, timings, files))
+    files["report"].write_text(_html(built, plan, files))
     return files
 
 
@@ -133,17 +108,18 @@ def _when(t: float | None) -> str:
     return datetime.datetime.fromtimestamp(t, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
-def _html(built: Rebuilt, plan: ScanPlan | None, timings: list[dict[str, Any]],
-          files: dict[str, Path]) -> str:
+def _html(built: Rebuilt, plan: ScanPlan | None, files: dict[str, Path]) -> str:
     info, result = built.info, built.result
     summary = result.summary
     sessions = [[s["session"], _when(s["started"]), _when(s["stopped"]), s["exit_status"] or
                  "running", s["reason"] or "", s["instrument"].get("model", ""),
                  s["instrument"].get("firmware", "")] for s in info["sessions"]]
-    committed = [t for t in timings if t["status"] == "committed"]
-    total = sum(t.get("duration", 0.0) for t in timings)
-    timing_rows = [[t["line_id"], t["attempt"], t["status"], t["samples"],
-                    f"{t['duration']:.2f}" if "duration" in t else "—"] for t in timings]
+    attempts = info["attempts"]
+    committed = [a for a in attempts if a["status"] == "committed"]
+    total = sum(a["ended"] - a["started"] for a in attempts if a["ended"] is not None)
+    timing_rows = [[a["line_id"], a["attempt"], a["status"], a["samples"],
+                    "—" if a["ended"] is None else f"{a['ended'] - a['started']:.2f}"]
+                   for a in attempts]
     faults = [[f["line_id"] if f["line_id"] is not None else "—", f["kind"], f["command"],
                f["detail"], f["action"]] for f in info["faults"]]
     design = built.design

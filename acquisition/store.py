@@ -507,6 +507,13 @@ class RunStore:
                 "SELECT line_id, kind, command, detail, action, time FROM faults WHERE run=?"
                 " ORDER BY ord", (run,))
         ]
+        summary["attempts"] = [
+            {"line_id": lid, "attempt": att, "started": t0, "ended": t1, "samples": n,
+             "status": status}
+            for lid, att, t0, t1, n, status in self._query(
+                "SELECT line_id, attempt, started, ended, n_samples, status FROM attempts"
+                " WHERE run=? ORDER BY ord", (run,))
+        ]
         return summary
 
     def resume_state(self, run_id: str) -> ResumeState:

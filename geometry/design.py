@@ -11,7 +11,7 @@ import hashlib
 import json
 import math
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -385,14 +385,6 @@ def parse_cutter(data: dict[str, Any], member: str, source: str) -> Cutter:
         concave_blade_angle=math.radians(r.number(table, "concave_blade_angle_deg", p, (0, 60))),
         convex_blade_angle=math.radians(r.number(table, "convex_blade_angle_deg", p, (0, 60))),
     )
-
-
-def with_settings(design: Design, member: str, side: str, settings: Settings) -> Design:
-    """A copy of the design with one flank's settings replaced (raw data kept in step)."""
-    raw = json.loads(json.dumps(design.raw))
-    raw.setdefault(member, {})[side] = settings_to_raw(settings, design.member(member).blank.method)
-    m = replace(design.member(member), **{side: settings})
-    return replace(design, raw=raw, **{member: m})
 
 
 def settings_to_raw(s: Settings, method: str) -> dict[str, float]:

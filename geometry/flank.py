@@ -9,8 +9,6 @@ tooth 0; normals are unit vectors out of the material.
 
 from __future__ import annotations
 
-from functools import cached_property
-
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
@@ -250,10 +248,6 @@ class NominalFlank:
         """Flank points and normals at axial-plane locations (L, R), mm."""
         return self.evaluate(*self.axial_map.from_axial(ell, rad))
 
-    def axial(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(L, R) of member-frame points, mm."""
-        return axial_coordinates(points)
-
     def locate(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(face, profile) of the axial-plane position of points (no projection)."""
         return self.axial_map.from_axial(*axial_coordinates(points))
@@ -304,12 +298,6 @@ class NominalFlank:
         foot = np.einsum("nij,nj->ni", back, foot)
         normal = np.einsum("nij,nj->ni", back, normal)
         return foot, normal, f, p, dist
-
-    @cached_property
-    def mean_point(self) -> tuple[np.ndarray, np.ndarray]:
-        """Point and normal at face = profile = 0."""
-        r, n = self.evaluate(0.0, 0.0)
-        return r, n
 
 
 def nominal_flank(design: Design, member: str = "gear", side: str = "convex") -> NominalFlank:

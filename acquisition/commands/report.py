@@ -17,5 +17,5 @@ def report(run: str, db: str, output: str, design_path: str | None, tooth: int |
     """Rebuild a stored run offline and write its report."""
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)
-        files = write_run_report(store, built, output)
+    files = write_run_report(built, output)
     click.echo(f"{built.run_id}: {files['report']}")
