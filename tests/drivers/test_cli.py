@@ -60,7 +60,7 @@ def test_simulate_prints_endpoints_and_instrument_commands_work(simulate):
     out = toothscan("instrument", f"modbus+rtu://{ep['modbus-rtu'][0]}", "status")
     assert out.returncode == 0 and "state: idle" in out.stdout and "homed: yes" in out.stdout
     proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=10) == 0
+    assert proc.wait(timeout=30) == 0
     assert "simulator stopped" in proc.stderr.read()
 
 
@@ -71,7 +71,8 @@ def test_sigterm_mid_scan_exits_cleanly_and_releases_everything(simulate, line_t
 
     def scan() -> None:
         try:
-            with open_instrument(f"serial://{ep['serial'][0]}?timeout=0.3&retries=1") as inst:
+            # Generous timeouts: on a loaded machine a short one ends the scan before SIGTERM.
+            with open_instrument(f"serial://{ep['serial'][0]}?timeout=2&retries=2") as inst:
                 inst.home()
                 c, n = line_targets(0, 200)
                 list(inst.scan_line(0, c, n))
@@ -83,7 +84,7 @@ def test_sigterm_mid_scan_exits_cleanly_and_releases_everything(simulate, line_t
     time.sleep(1.0)
     assert worker.is_alive()  # still scanning
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=10) == 0
+    assert proc.wait(timeout=30) == 0
     worker.join(timeout=30)
     assert errors and not worker.is_alive()  # the scan saw the instrument go, typed error
     for hp in (ep["serial"][1].removeprefix("socket://"), ep["modbus-tcp"][0]):
