@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from acquisition.documents import Subscriber, new_run_id
-from acquisition.store import ResumeState
-from drivers.instrument import (
+from toothscan.acquisition.documents import Subscriber, new_run_id
+from toothscan.acquisition.store import ResumeState
+from toothscan.drivers.instrument import (
     ConnectionLost,
     FaultEvent,
     Identity,
@@ -30,8 +30,8 @@ from drivers.instrument import (
     ProtocolError,
     SampleBatch,
 )
-from geometry.errors import BadInput
-from geometry.plan import ScanLine, ScanPlan
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.plan import ScanLine, ScanPlan
 
 RADIUS_TOLERANCE = 1e-6  # mm
 

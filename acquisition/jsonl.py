@@ -7,8 +7,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from acquisition.documents import check_document, samples_arrays, to_json
-from geometry.errors import BadInput
+from toothscan.acquisition.documents import check_document, samples_arrays, to_json
+from toothscan.geometry.errors import BadInput
 
 
 class JsonlWriter:

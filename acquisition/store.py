@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from acquisition.documents import samples_arrays
-from geometry.errors import BadInput
+from toothscan.acquisition.documents import samples_arrays
+from toothscan.geometry.errors import BadInput
 
 APPLICATION_ID = 0x54534331  # "TSC1"
 SCHEMA_VERSION = 1

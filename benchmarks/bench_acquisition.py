@@ -29,12 +29,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from acquisition.instruments import connect_instrument  # noqa: E402
-from acquisition.run import run_scan  # noqa: E402
-from acquisition.store import RunStore  # noqa: E402
-from drivers.instrument import Identity, Instrument, SampleBatch, Status  # noqa: E402
-from geometry.design import load_design  # noqa: E402
-from geometry.planning import contact_line_plan  # noqa: E402
+from toothscan.acquisition.store import RunStore  # noqa: E402
+from toothscan.drivers.instrument import Identity, Instrument, SampleBatch, Status  # noqa: E402
+from toothscan.geometry.design import load_design  # noqa: E402
+from toothscan.geometry.planning import contact_line_plan  # noqa: E402
+from toothscan.instruments import connect_instrument  # noqa: E402
+from toothscan.run import run_scan  # noqa: E402
 
 DESIGN = ROOT / "examples" / "hypoid-6x37.toml"
 URL = f"sim://?design={DESIGN}&seed=1&accel=0"

@@ -14,9 +14,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _table import best_of, write_table  # noqa: E402
 
-from geometry.design import load_design  # noqa: E402
-from geometry.flank import nominal_flank  # noqa: E402
-from geometry.planning import contact_line_plan, grid_plan  # noqa: E402
+from toothscan.geometry.design import load_design  # noqa: E402
+from toothscan.geometry.flank import nominal_flank  # noqa: E402
+from toothscan.geometry.planning import contact_line_plan, grid_plan  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

@@ -28,12 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
 from _table import write_table  # noqa: E402
 
-from geometry.design import load_design  # noqa: E402
-from geometry.flank import nominal_flank  # noqa: E402
-from geometry.planning import contact_line_plan  # noqa: E402
-from reconstruct.pipeline import Options, reconstruct  # noqa: E402
-from reconstruct.scan import Scan  # noqa: E402
-from simulator.instrument import SimInstrument, Timing  # noqa: E402
+from toothscan.geometry.design import load_design  # noqa: E402
+from toothscan.geometry.flank import nominal_flank  # noqa: E402
+from toothscan.geometry.planning import contact_line_plan  # noqa: E402
+from toothscan.reconstruct.pipeline import Options, reconstruct  # noqa: E402
+from toothscan.reconstruct.scan import Scan  # noqa: E402
+from toothscan.simulator.instrument import SimInstrument, Timing  # noqa: E402
 
 DESIGN = ROOT / "examples" / "hypoid-6x37.toml"
 SIDE = "convex"

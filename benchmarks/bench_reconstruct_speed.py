@@ -27,8 +27,8 @@ GOALS = {527: 0.2, 100_000: 5.0, 1_000_000: 60.0}
 
 CHILD = """
 import json, resource, sys, time
-from reconstruct.pipeline import reconstruct
-from reconstruct.synthetic import Patch, SyntheticFlank
+from toothscan.reconstruct.pipeline import reconstruct
+from toothscan.reconstruct.synthetic import Patch, SyntheticFlank
 n, m = int(sys.argv[1]), int(sys.argv[2])
 flank = SyntheticFlank(form={"pressure_angle": 3e-3, "lengthwise_crowning": -4e-3},
                        patches=[Patch(0.35, -0.4, 0.45, 0.45, 0.008, edge=0.3),

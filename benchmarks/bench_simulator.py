@@ -18,13 +18,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from geometry.derive import derive_design  # noqa: E402
-from geometry.design import Design, load_design, parse_design, read_toml  # noqa: E402
-from geometry.flank import nominal_flank  # noqa: E402
-from simulator.instrument import SimInstrument, Timing  # noqa: E402
-from simulator.probe import touch  # noqa: E402
-from simulator.scenarios import SCENARIOS  # noqa: E402
-from simulator.truth import TrueFlank  # noqa: E402
+from toothscan.geometry.derive import derive_design  # noqa: E402
+from toothscan.geometry.design import Design, load_design, parse_design, read_toml  # noqa: E402
+from toothscan.geometry.flank import nominal_flank  # noqa: E402
+from toothscan.simulator.instrument import SimInstrument, Timing  # noqa: E402
+from toothscan.simulator.probe import touch  # noqa: E402
+from toothscan.simulator.scenarios import SCENARIOS  # noqa: E402
+from toothscan.simulator.truth import TrueFlank  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out" / "simulator.md"
 

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers import open_instrument
-from geometry.design import load_design
-from geometry.flank import nominal_flank
+from toothscan.drivers import open_instrument
+from toothscan.geometry.design import load_design
+from toothscan.geometry.flank import nominal_flank
 
 ROOT = Path(__file__).resolve().parents[1]
 DESIGN = ROOT / "examples" / "hypoid-6x37.toml"
@@ -43,7 +43,7 @@ def targets(lines: int, m: int) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def simulate(*args: str) -> tuple[subprocess.Popen, list[str]]:
-    proc = subprocess.Popen([sys.executable, "-m", "acquisition.cli", "simulate", "--design",
+    proc = subprocess.Popen([sys.executable, "-m", "toothscan.cli", "simulate", "--design",
                              str(DESIGN), "--accel", "0", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     n = sum(a.startswith("--serial") or a.startswith("--modbus") for a in args)
@@ -76,7 +76,7 @@ def run(url: str, plan: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]
 
 def sim_alone(plan: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
     """The simulator's own cost (contact computation) per line: the end-to-end ceiling."""
-    from simulator.instrument import SimInstrument, Timing
+    from toothscan.simulator.instrument import SimInstrument, Timing
 
     sim = SimInstrument(load_design(DESIGN), seed=0, timing=Timing(accel=None))
     sim.home()
@@ -89,7 +89,7 @@ def sim_alone(plan: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
 def scan_reply_bytes(plan: list[tuple[np.ndarray, np.ndarray]]) -> tuple[int, int]:
     """(bytes, payload characters) the instrument sends in reply to the plan's ScanLine
     commands alone (acknowledge, sample frames, done), from the codec."""
-    from drivers import serial_codec as sc
+    from toothscan.drivers import serial_codec as sc
 
     scan = payload = seq = 0
     for k, (c, _) in enumerate(plan):
@@ -109,8 +109,8 @@ def scan_reply_bytes(plan: list[tuple[np.ndarray, np.ndarray]]) -> tuple[int, in
 def paced_serial(plan: list[tuple[np.ndarray, np.ndarray]]) -> tuple[dict[str, float], int, int]:
     """The serial protocol paced at BAUD over a pty, server in process so its byte counters
     can be read: (run figures, bytes sent by the instrument, payload characters sent)."""
-    from simulator.instrument import SimInstrument, Timing
-    from simulator.serve import SimServers
+    from toothscan.simulator.instrument import SimInstrument, Timing
+    from toothscan.simulator.serve import SimServers
 
     sim = SimInstrument(load_design(DESIGN), seed=0, timing=Timing(accel=None))
     with SimServers(sim, baud=BAUD, pacing=True) as srv:

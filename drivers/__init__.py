@@ -4,9 +4,9 @@
 schemes (the in-process ``sim://`` is registered by ``acquisition``).
 """
 
-from drivers.modbus_driver import factory_modbus
-from drivers.serial_driver import factory_serial
-from drivers.urls import open_instrument, parse_url, register_scheme, schemes
+from toothscan.drivers.modbus_driver import factory_modbus
+from toothscan.drivers.serial_driver import factory_serial
+from toothscan.drivers.urls import open_instrument, parse_url, register_scheme, schemes
 
 for _scheme in ("serial", "socket", "rfc2217"):
     register_scheme(_scheme, factory_serial)

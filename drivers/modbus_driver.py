@@ -20,8 +20,8 @@ from pymodbus import FramerType, ModbusException
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.pdu import ExceptionResponse
 
-from drivers import modbus_map as mm
-from drivers.instrument import (
+from toothscan.drivers import modbus_map as mm
+from toothscan.drivers.instrument import (
     CommandRejected,
     ConnectionLost,
     FaultEvent,
@@ -34,8 +34,8 @@ from drivers.instrument import (
     SampleBatch,
     Status,
 )
-from drivers.urls import parse_url
-from geometry.errors import BadInput
+from toothscan.drivers.urls import parse_url
+from toothscan.geometry.errors import BadInput
 
 E_ABORTED = 8
 logging.getLogger("pymodbus").addHandler(logging.NullHandler())  # no last-resort stderr noise

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 MAGIC = 0x5453  # "TS"
 MAP_VERSION = 1

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 MAX_LINE = 2048  # bytes, terminator included
 SAMPLE_RECORD = struct.Struct(">IHiii")  # seq mod 2**32, index, x, y, z (nm)

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers import serial_codec as sc
-from drivers.instrument import (
+from toothscan.drivers import serial_codec as sc
+from toothscan.drivers.instrument import (
     CommandRejected,
     ConnectionLost,
     FaultEvent,
@@ -32,8 +32,8 @@ from drivers.instrument import (
     SampleBatch,
     Status,
 )
-from drivers.transport import LineTransport, LinkDown
-from geometry.errors import BadInput
+from toothscan.drivers.transport import LineTransport, LinkDown
+from toothscan.geometry.errors import BadInput
 
 PROTOCOL = "toothscan-serial/1"
 ERR_ABORTED = 8
@@ -461,7 +461,7 @@ class _Accumulator:
 
 def factory_serial(url: str, **opts: object) -> SerialInstrument:
     """``serial:///dev/tty...?baud=`` and pyserial URLs (``socket://``, ``rfc2217://``)."""
-    from drivers.urls import parse_url
+    from toothscan.drivers.urls import parse_url
 
     u = parse_url(url)
     baud = int(u.number("baud", 115200, 50, 4_000_000))

@@ -15,7 +15,7 @@ import time
 
 import serial
 
-from drivers.serial_codec import MAX_LINE
+from toothscan.drivers.serial_codec import MAX_LINE
 
 POLL_S = 0.02  # pyserial read timeout; the line deadline is enforced on top of it
 

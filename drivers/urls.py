@@ -18,8 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl
 
-from drivers.instrument import Instrument
-from geometry.errors import BadInput
+from toothscan.drivers.instrument import Instrument
+from toothscan.geometry.errors import BadInput
 
 Factory = Callable[..., Instrument]
 _REGISTRY: dict[str, Factory] = {}

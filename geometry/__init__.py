@@ -1,5 +1,5 @@
 """Nominal gear geometry: design files, flanks, gear-pair kinematics, contact lines, scan plans."""
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 __all__ = ["BadInput"]

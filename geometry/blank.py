@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.design import Blank
+from toothscan.geometry.design import Blank
 
 
 @dataclass(frozen=True)

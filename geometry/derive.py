@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from geometry.design import (
+from toothscan.geometry.design import (
     MEMBERS,
     Blank,
     Cutter,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 MEMBERS = ("gear", "pinion")
 SIDES = ("concave", "convex")

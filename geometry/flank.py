@@ -13,10 +13,10 @@ import numpy as np
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
-from geometry.blank import AxialMap, axial_coordinates
-from geometry.design import Design
-from geometry.errors import BadInput
-from geometry.machine import Machine, rot_z
+from toothscan.geometry.blank import AxialMap, axial_coordinates
+from toothscan.geometry.design import Design
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.machine import Machine, rot_z
 
 _TABLE = np.linspace(-1.3, 1.3, 27)
 _CHUNK = 1 << 16

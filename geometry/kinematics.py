@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from geometry.design import Design
-from geometry.machine import rot_z
-from geometry.plan import GearPair
+from toothscan.geometry.design import Design
+from toothscan.geometry.machine import rot_z
+from toothscan.geometry.plan import GearPair
 
 
 def gear_pair(design: Design) -> GearPair:

@@ -29,7 +29,7 @@ from functools import cached_property
 
 import numpy as np
 
-from geometry.design import Blank, Settings
+from toothscan.geometry.design import Blank, Settings
 
 
 def rot_z(angle: np.ndarray | float) -> np.ndarray:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 PLAN_VERSION = 1
 ROLES = ("measure", "validation")

@@ -14,12 +14,12 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from scipy.interpolate import make_interp_spline
 
-from geometry.design import Design
-from geometry.errors import BadInput
-from geometry.flank import NominalFlank, nominal_flank
-from geometry.kinematics import contact_angle, contact_ratio, gear_pair
-from geometry.machine import rot_z
-from geometry.plan import ScanLine, ScanPlan
+from toothscan.geometry.design import Design
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.flank import NominalFlank, nominal_flank
+from toothscan.geometry.kinematics import contact_angle, contact_ratio, gear_pair
+from toothscan.geometry.machine import rot_z
+from toothscan.geometry.plan import ScanLine, ScanPlan
 
 LINE_SPACING = 1.0 / 16.0  # of the angular pitch
 _DENSE = 121

@@ -11,7 +11,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from reconstruct.nurbs import NurbsSurface, averaged_knots, fit_scattered
+from toothscan.reconstruct.nurbs import NurbsSurface, averaged_knots, fit_scattered
 
 FORM_TERMS = ("offset", "pressure_angle", "spiral_angle", "profile_crowning",
               "lengthwise_crowning", "twist")

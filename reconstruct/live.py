@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from geometry.errors import BadInput
-from reconstruct.deviations import Flank, against_best_fit, against_nominal
-from reconstruct.pipeline import (
+from toothscan.geometry.errors import BadInput
+from toothscan.reconstruct.deviations import Flank, against_best_fit, against_nominal
+from toothscan.reconstruct.pipeline import (
     Compensated,
     Options,
     Result,
@@ -26,8 +26,8 @@ from reconstruct.pipeline import (
     reconstruct,
     segment_surface,
 )
-from reconstruct.scan import MIN_LINES, Scan
-from reconstruct.segment import Segmentation, noise_sigma
+from toothscan.reconstruct.scan import MIN_LINES, Scan
+from toothscan.reconstruct.segment import Segmentation, noise_sigma
 
 
 @dataclass

@@ -19,9 +19,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import matplotlib.tri as mtri  # noqa: E402
 import numpy as np  # noqa: E402
 
-from reconstruct.mesh import to_trimesh  # noqa: E402
-from reconstruct.nurbs import NurbsSurface  # noqa: E402
-from reconstruct.pipeline import UM, Result  # noqa: E402
+from toothscan.reconstruct.mesh import to_trimesh  # noqa: E402
+from toothscan.reconstruct.nurbs import NurbsSurface  # noqa: E402
+from toothscan.reconstruct.pipeline import UM, Result  # noqa: E402
 
 
 def _jsonable(obj: Any) -> Any:

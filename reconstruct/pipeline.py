@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geometry.errors import BadInput
-from reconstruct.deviations import (
+from toothscan.geometry.errors import BadInput
+from toothscan.reconstruct.deviations import (
     FORM_TERMS,
     DeviationSurface,
     Flank,
@@ -27,14 +27,14 @@ from reconstruct.deviations import (
     robust_fit,
     split_form,
 )
-from reconstruct.mesh import (
+from toothscan.reconstruct.mesh import (
     beyond_boundary,
     closest_points_on_mesh,
     face_geometry,
     inertia_normals,
     triangulate_lines,
 )
-from reconstruct.nurbs import (
+from toothscan.reconstruct.nurbs import (
     NurbsSurface,
     averaged_knots,
     chord_parameters,
@@ -44,8 +44,13 @@ from reconstruct.nurbs import (
     grid_parameters,
     local_interpolation,
 )
-from reconstruct.scan import Scan
-from reconstruct.segment import Segmentation, noise_sigma, segment_improved, segment_papers
+from toothscan.reconstruct.scan import Scan
+from toothscan.reconstruct.segment import (
+    Segmentation,
+    noise_sigma,
+    segment_improved,
+    segment_papers,
+)
 
 UM = 1e3  # µm per mm
 ERROR_KEYS = ("mean_de_um", "max_de_um", "mean_normal_um", "max_normal_um")

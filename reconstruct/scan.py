@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 REQUIRED = ("line", "index", "x", "y", "z")
 NORMAL_COLUMNS = ("nx", "ny", "nz")

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from reconstruct.mesh import face_geometry, face_neighbours
+from toothscan.reconstruct.mesh import face_geometry, face_neighbours
 
 
 @dataclass

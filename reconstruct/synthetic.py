@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from reconstruct.scan import Scan
+from toothscan.reconstruct.scan import Scan
 
 
 @dataclass

@@ -23,7 +23,7 @@ from collections import Counter
 
 import numpy as np
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 KINDS: tuple[str, ...] = ("corrupt", "drop", "delay", "disconnect", "alarm", "stuck")
 TRANSPORT_KINDS: tuple[str, ...] = ("corrupt", "drop", "delay", "disconnect")

@@ -58,12 +58,12 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from drivers.instrument import Identity, Status
-from geometry.errors import BadInput
-from simulator.faults import FaultConfig
-from simulator.probe import Contact, touch
-from simulator.scenarios import SIDES, Scenario, get_scenario
-from simulator.truth import GroundTruth, TrueFlank, rotation_z
+from toothscan.drivers.instrument import Identity, Status
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.probe import Contact, touch
+from toothscan.simulator.scenarios import SIDES, Scenario, get_scenario
+from toothscan.simulator.truth import GroundTruth, TrueFlank, rotation_z
 
 ALARM_NOT_HOMED = 100
 ALARM_OVERTRAVEL = 101
@@ -163,7 +163,7 @@ class SimInstrument:
         if not (np.isfinite(noise_um) and noise_um >= 0):
             raise BadInput(f"noise {noise_um!r} µm: expected a number >= 0")
         if flanks is None:
-            from geometry.flank import nominal_flank
+            from toothscan.geometry.flank import nominal_flank
 
             flanks = {side: nominal_flank(design, member=member, side=side) for side in SIDES}
         self.design = design

@@ -22,9 +22,9 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from drivers import modbus_map as mm
-from geometry.errors import BadInput
-from simulator.instrument import SimAborted, SimAlarm
+from toothscan.drivers import modbus_map as mm
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.instrument import SimAborted, SimAlarm
 
 E_ABORTED, E_INTERNAL = 8, 9
 DEAD_S = 0.1  # s a serial line stays dead after a "disconnect" fault

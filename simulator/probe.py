@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simulator.truth import TrueFlank
+from toothscan.simulator.truth import TrueFlank
 
 TOLERANCE = 1e-9
 """Newton residual bound |F|, mm (the nominal flank's own solve is good to about 1e-10 mm)."""

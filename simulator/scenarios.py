@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geometry.errors import BadInput
-from simulator.wear import Deviation, FormError, Pits, Wear
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.wear import Deviation, FormError, Pits, Wear
 
 SIDES: tuple[str, ...] = ("concave", "convex")
 FORM_AMPLITUDE = 2e-3

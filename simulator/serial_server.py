@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers import serial_codec as sc
-from drivers.serial_driver import PROTOCOL
-from geometry.errors import BadInput
-from simulator.instrument import SimAborted, SimAlarm
-from simulator.server_links import PtyLink, TcpLink
+from toothscan.drivers import serial_codec as sc
+from toothscan.drivers.serial_driver import PROTOCOL
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.instrument import SimAborted, SimAlarm
+from toothscan.simulator.server_links import PtyLink, TcpLink
 
 FLUSH_S = 0.02  # a partly filled sample frame leaves after at most this long
 CACHE = 64  # commands whose replies are kept for re-sent (same-tag) commands

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from geometry.errors import BadInput
-from simulator.faults import FaultConfig
-from simulator.modbus_server import ModbusInstrumentState, ModbusSimServer
-from simulator.serial_server import SerialProtocolServer
-from simulator.server_links import PtyLink, PtyPair, TcpLink, TtyLink
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.modbus_server import ModbusInstrumentState, ModbusSimServer
+from toothscan.simulator.serial_server import SerialProtocolServer
+from toothscan.simulator.server_links import PtyLink, PtyPair, TcpLink, TtyLink
 
 
 def host_port(text: str, what: str) -> tuple[str, int]:

@@ -17,7 +17,7 @@ import threading
 import time
 import tty
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 WRITE_WAIT_S = 1.0  # a peer that reads nothing for this long loses what we write
 

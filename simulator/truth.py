@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from simulator.wear import Deviation
+from toothscan.simulator.wear import Deviation
 
 NORMAL_STEP = 1e-5
 """Central-difference step for the nominal normal's derivatives, normalized units."""

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from geometry.design import Design, load_design
+from toothscan.geometry.design import Design, load_design
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"

@@ -18,8 +18,8 @@ def design_path() -> Path:
 @pytest.fixture(scope="session")
 def sim_plan(design_path, tmp_path_factory) -> Path:
     """A contact-line plan of the convex gear flank: 6 lines of 12 points."""
-    from geometry.design import load_design
-    from geometry.planning import contact_line_plan
+    from toothscan.geometry.design import load_design
+    from toothscan.geometry.planning import contact_line_plan
 
     path = tmp_path_factory.mktemp("plan") / "plan.json"
     contact_line_plan(load_design(design_path), "convex", lines=6, points=12).save(path)
@@ -29,8 +29,8 @@ def sim_plan(design_path, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def multi_plan(design_path, tmp_path_factory) -> Path:
     """A plan of both flanks of teeth 0 and 5: 4 contact lines of 8 points each."""
-    from geometry.design import load_design
-    from geometry.planning import contact_line_plan
+    from toothscan.geometry.design import load_design
+    from toothscan.geometry.planning import contact_line_plan
 
     path = tmp_path_factory.mktemp("plan") / "multi.json"
     contact_line_plan(load_design(design_path), "both", lines=4, points=8, teeth=(0, 5)

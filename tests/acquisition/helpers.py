@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.instrument import (
+from toothscan.drivers.instrument import (
     Identity,
     Instrument,
     InstrumentAlarm,
@@ -19,7 +19,7 @@ from drivers.instrument import (
     SampleBatch,
     Status,
 )
-from geometry.plan import GearPair, ScanLine, ScanPlan
+from toothscan.geometry.plan import GearPair, ScanLine, ScanPlan
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -106,7 +106,7 @@ class ScriptedInstrument(Instrument):
 
 def cli(capsys, *args: str) -> tuple[int, str, str]:
     """Run the toothscan command line in process: (exit code, stdout, stderr)."""
-    from acquisition.cli import main
+    from toothscan.cli import main
 
     with pytest.raises(SystemExit) as exc:
         main(list(args))
@@ -118,7 +118,7 @@ def cli(capsys, *args: str) -> tuple[int, str, str]:
 def toothscan(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     """Run the toothscan command line in a subprocess."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", "acquisition.cli", *args], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "toothscan.cli", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from acquisition.engine import RunEngine
-from acquisition.interrupt import ctrl_c_stops
-from acquisition.run import run_scan, select_tooth
-from acquisition.store import RunStore
-from geometry.errors import BadInput
 from tests.acquisition.helpers import ScriptedInstrument, flat_plan
+from toothscan.acquisition.engine import RunEngine
+from toothscan.acquisition.store import RunStore
+from toothscan.geometry.errors import BadInput
+from toothscan.interrupt import ctrl_c_stops
+from toothscan.run import run_scan, select_tooth
 
 
 def _docs(engine_sinks: list) -> list:
@@ -191,7 +191,7 @@ def test_progress_display_shows_lines_samples_rate(tmp_path):
 
     from rich.console import Console
 
-    from acquisition.progress import ProgressDisplay
+    from toothscan.progress import ProgressDisplay
 
     screen = io.StringIO()
     display = ProgressDisplay(Console(file=screen, force_terminal=True, width=150))

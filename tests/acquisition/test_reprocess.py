@@ -6,12 +6,12 @@ import json
 
 import numpy as np
 
-from acquisition.instruments import connect_instrument
-from acquisition.run import run_scan
-from acquisition.store import RunStore
-from geometry.plan import ScanPlan
-from reconstruct.live import LiveReconstruction, reconstruct_documents
 from tests.acquisition.helpers import cli, sim_url
+from toothscan.acquisition.store import RunStore
+from toothscan.geometry.plan import ScanPlan
+from toothscan.instruments import connect_instrument
+from toothscan.reconstruct.live import LiveReconstruction, reconstruct_documents
+from toothscan.run import run_scan
 
 
 def test_live_and_offline_build_the_same_model(sim_plan, design_path, tmp_path, capsys):

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from acquisition.store import RunStore
-from geometry.plan import ScanPlan
 from tests.acquisition.helpers import ROOT, sim_url, toothscan
+from toothscan.acquisition.store import RunStore
+from toothscan.geometry.plan import ScanPlan
 
 
 def committed(db: Path) -> int:
@@ -32,7 +32,7 @@ def committed(db: Path) -> int:
 
 def start_scan(plan: Path, url: str, db: Path) -> subprocess.Popen:
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
-    return subprocess.Popen([sys.executable, "-m", "acquisition.cli", "scan", "--plan",
+    return subprocess.Popen([sys.executable, "-m", "toothscan.cli", "scan", "--plan",
                              str(plan), "--instrument", url, "--db", str(db)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -185,8 +185,8 @@ def test_bad_input_exits_2_with_one_line(sim_plan, design_path, tmp_path, args, 
 
 
 def test_plan_of_another_design_is_bad_input(sim_plan, tmp_path):
-    from geometry.derive import derive_design
-    from geometry.design import read_toml, to_toml
+    from toothscan.geometry.derive import derive_design
+    from toothscan.geometry.design import read_toml, to_toml
 
     other = tmp_path / "spiral.toml"
     other.write_text(to_toml(derive_design(read_toml(ROOT / "examples" /
@@ -198,8 +198,8 @@ def test_plan_of_another_design_is_bad_input(sim_plan, tmp_path):
 
 def test_injected_alarm_keeps_every_sample_the_simulator_sent(sim_plan, design_path, tmp_path):
     """Seed 2: the injected alarm stops line 2 at target 5; its 5 samples are kept."""
-    from acquisition.instruments import connect_instrument
-    from acquisition.run import run_scan
+    from toothscan.instruments import connect_instrument
+    from toothscan.run import run_scan
 
     instrument = connect_instrument(sim_url(design_path, accel=0, seed=2, faults="alarm=0.02"))
     with RunStore(tmp_path / "runs.db") as store:

@@ -6,9 +6,9 @@ import sqlite3
 
 import pytest
 
-from acquisition.run import run_scan
-from acquisition.store import RunStore
 from tests.acquisition.helpers import ScriptedInstrument, cli, flat_plan
+from toothscan.acquisition.store import RunStore
+from toothscan.run import run_scan
 
 
 @pytest.fixture
@@ -52,7 +52,7 @@ def test_csv_export_import_export_is_identical(db, tmp_path, capsys):
 
 
 def test_csv_export_reads_back_in_reconstruct(db, tmp_path, capsys):
-    scan_module = pytest.importorskip("reconstruct.scan")
+    scan_module = pytest.importorskip("toothscan.reconstruct.scan")
     path, run_id, _ = db
     out = tmp_path / "a.csv"
     cli(capsys, "export", run_id, "--db", str(path), "--format", "csv", "-o", str(out),

@@ -12,13 +12,13 @@ import time
 import numpy as np
 import pytest
 
-from acquisition.store import RunStore
-from geometry.design import load_design
-from geometry.plan import ScanPlan
-from simulator.faults import FaultConfig
-from simulator.instrument import SimInstrument, Timing
-from simulator.serve import SimServers
 from tests.acquisition.helpers import ROOT, cli, toothscan
+from toothscan.acquisition.store import RunStore
+from toothscan.geometry.design import load_design
+from toothscan.geometry.plan import ScanPlan
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimInstrument, Timing
+from toothscan.simulator.serve import SimServers
 
 ENDPOINTS = {
     "serial-pty": lambda srv: f"serial://{srv.add_serial('pty')}?timeout=0.3",
@@ -67,7 +67,7 @@ def test_scan_against_toothscan_simulate(sim_plan, design_path, tmp_path):
     """Two processes, as on the shop floor: ``toothscan simulate`` serves, ``scan`` measures."""
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
     server = subprocess.Popen(
-        [sys.executable, "-m", "acquisition.cli", "simulate", "--design", str(design_path),
+        [sys.executable, "-m", "toothscan.cli", "simulate", "--design", str(design_path),
          "--seed", "1", "--serial", "pty", "--modbus-tcp", "127.0.0.1:0", "--accel", "0",
          "--no-pacing"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:

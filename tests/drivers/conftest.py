@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geometry.design import load_design
-from geometry.flank import nominal_flank
-from simulator.faults import FaultConfig
-from simulator.instrument import SimInstrument, Timing
-from simulator.serve import SimServers
+from toothscan.geometry.design import load_design
+from toothscan.geometry.flank import nominal_flank
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimInstrument, Timing
+from toothscan.simulator.serve import SimServers
 
 DESIGN = Path(__file__).resolve().parents[2] / "examples" / "hypoid-6x37.toml"
 

@@ -13,14 +13,14 @@ from pathlib import Path
 
 import pytest
 
-from drivers import open_instrument
+from toothscan.drivers import open_instrument
 
 ROOT = Path(__file__).resolve().parents[2]
 DESIGN = str(ROOT / "examples" / "hypoid-6x37.toml")
 
 
 def toothscan(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "acquisition.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "toothscan.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -29,7 +29,7 @@ def simulate():
     procs = []
 
     def start(*args: str, n_endpoints: int) -> tuple[subprocess.Popen, dict[str, list[str]]]:
-        proc = subprocess.Popen([sys.executable, "-m", "acquisition.cli", "simulate",
+        proc = subprocess.Popen([sys.executable, "-m", "toothscan.cli", "simulate",
                                  "--design", DESIGN, "--seed", "1", *args], cwd=ROOT,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(proc)

@@ -10,9 +10,9 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from drivers import open_instrument
-from drivers.instrument import CommandRejected, InstrumentAborted, InstrumentAlarm
-from simulator.instrument import Timing
+from toothscan.drivers import open_instrument
+from toothscan.drivers.instrument import CommandRejected, InstrumentAborted, InstrumentAlarm
+from toothscan.simulator.instrument import Timing
 
 
 def url_for(srv, kind: str) -> str:

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import modbus_map as mm
-from geometry.errors import BadInput
+from toothscan.drivers import modbus_map as mm
+from toothscan.geometry.errors import BadInput
 
 
 def test_int32_is_high_word_first():

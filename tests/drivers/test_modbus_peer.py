@@ -15,8 +15,8 @@ import pytest
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from drivers import open_instrument
-from drivers.instrument import InstrumentAlarm
+from toothscan.drivers import open_instrument
+from toothscan.drivers.instrument import InstrumentAlarm
 
 
 def s32(values) -> list[int]:

@@ -12,14 +12,14 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from drivers import modbus_map as mm
-from drivers.instrument import (
+from toothscan.drivers import modbus_map as mm
+from toothscan.drivers.instrument import (
     CommandRejected,
     InstrumentAlarm,
     InstrumentTimeout,
     ProtocolError,
 )
-from drivers.modbus_driver import factory_modbus
+from toothscan.drivers.modbus_driver import factory_modbus
 
 SILENT = "silent"  # no answer: the driver must time out, reconnect and retry
 

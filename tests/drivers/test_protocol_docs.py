@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers import modbus_map as mm
-from drivers import serial_codec as sc
+from toothscan.drivers import modbus_map as mm
+from toothscan.drivers import serial_codec as sc
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
 

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import serial_codec as sc
-from geometry.errors import BadInput
+from toothscan.drivers import serial_codec as sc
+from toothscan.geometry.errors import BadInput
 
 
 def test_frame_layout_and_crc_are_as_documented():

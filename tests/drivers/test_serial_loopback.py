@@ -12,9 +12,9 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from drivers import open_instrument
-from drivers.instrument import InstrumentAborted, InstrumentAlarm
-from simulator.instrument import Timing
+from toothscan.drivers import open_instrument
+from toothscan.drivers.instrument import InstrumentAborted, InstrumentAlarm
+from toothscan.simulator.instrument import Timing
 
 
 @pytest.mark.parametrize("where", ["pty", "socket://127.0.0.1:0"])

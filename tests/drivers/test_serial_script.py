@@ -12,16 +12,16 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 
-from drivers import serial_codec as sc
-from drivers.instrument import (
+from toothscan.drivers import serial_codec as sc
+from toothscan.drivers.instrument import (
     CommandRejected,
     InstrumentAborted,
     InstrumentAlarm,
     InstrumentTimeout,
     ProtocolError,
 )
-from drivers.serial_driver import SerialInstrument
-from drivers.transport import LinkDown
+from toothscan.drivers.serial_driver import SerialInstrument
+from toothscan.drivers.transport import LinkDown
 
 DOWN = object()  # in a reply list: the link drops here
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from drivers import open_instrument, parse_url, register_scheme, schemes
-from drivers.modbus_driver import ModbusInstrument
-from drivers.serial_driver import SerialInstrument
-from geometry.errors import BadInput
+from toothscan.drivers import open_instrument, parse_url, register_scheme, schemes
+from toothscan.drivers.modbus_driver import ModbusInstrument
+from toothscan.drivers.serial_driver import SerialInstrument
+from toothscan.geometry.errors import BadInput
 
 
 def test_builtin_schemes_open_the_right_driver():

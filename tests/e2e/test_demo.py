@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.demo import run_demo
-from acquisition.store import RunStore
+from toothscan.acquisition.store import RunStore
+from toothscan.demo import run_demo
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_servers_are_released(demo) -> None:
 
 def test_report_command_rewrites_the_report(demo, tmp_path: Path) -> None:
     res, out = demo
-    cmd = [sys.executable, "-m", "acquisition.cli", "report", res.run_id, "--db",
+    cmd = [sys.executable, "-m", "toothscan.cli", "report", res.run_id, "--db",
            str(out / "runs.db"), "-o", str(tmp_path / "again")]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr

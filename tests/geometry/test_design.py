@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from geometry.derive import cradle_angle, derive_design, radial_setting
-from geometry.design import load_design, parse_design, read_toml, to_toml
-from geometry.errors import BadInput
-from geometry.flank import nominal_flank
+from toothscan.geometry.derive import cradle_angle, derive_design, radial_setting
+from toothscan.geometry.design import load_design, parse_design, read_toml, to_toml
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.flank import nominal_flank
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 HYPOID = EXAMPLES / "hypoid-6x37.toml"
@@ -107,7 +107,7 @@ def test_settings_with_which_the_cutter_never_reaches_the_blank() -> None:
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "acquisition.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "toothscan.cli", *args], capture_output=True,
                           text=True, timeout=60)
 
 

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geometry.blank import axial_coordinates
-from geometry.design import Design
-from geometry.flank import nominal_flank
+from toothscan.geometry.blank import axial_coordinates
+from toothscan.geometry.design import Design
+from toothscan.geometry.flank import nominal_flank
 
 SIDES = ("concave", "convex")
 GRID = np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-1, 1, 7), indexing="ij")

@@ -12,10 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geometry.design import Design
-from geometry.errors import BadInput
-from geometry.flank import nominal_flank
-from geometry.kinematics import (
+from toothscan.geometry.design import Design
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.flank import nominal_flank
+from toothscan.geometry.kinematics import (
     contact_angle,
     contact_ratio,
     distance_to_pinion_axis,
@@ -23,9 +23,14 @@ from geometry.kinematics import (
     meshing_coefficients,
     meshing_function,
 )
-from geometry.machine import rot_z
-from geometry.plan import ScanPlan
-from geometry.planning import LINE_SPACING, ContactAngleField, contact_line_plan, grid_plan
+from toothscan.geometry.machine import rot_z
+from toothscan.geometry.plan import ScanPlan
+from toothscan.geometry.planning import (
+    LINE_SPACING,
+    ContactAngleField,
+    contact_line_plan,
+    grid_plan,
+)
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -150,7 +155,7 @@ def test_plan_refuses_bad_requests(hypoid: Design) -> None:
 def test_plan_command_writes_plan_and_picture(tmp_path: Path) -> None:
     out, png = tmp_path / "plan.json", tmp_path / "plan.png"
     res = subprocess.run(
-        [sys.executable, "-m", "acquisition.cli", "plan", str(EXAMPLES / "hypoid-6x37.toml"),
+        [sys.executable, "-m", "toothscan.cli", "plan", str(EXAMPLES / "hypoid-6x37.toml"),
          "--member", "gear", "--flank", "convex", "--kind", "contact-lines", "--lines", "17",
          "--points", "31", "--probe-radius", "1.0", "-o", str(out), "--plot", str(png)],
         capture_output=True, text=True, timeout=120)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from reconstruct.synthetic import Patch, SyntheticFlank
+from toothscan.reconstruct.synthetic import Patch, SyntheticFlank
 
 FORM = {"pressure_angle": 3e-3, "lengthwise_crowning": -4e-3}
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.cli import main
-from reconstruct.scan import read_points_csv
+from toothscan.cli import main
+from toothscan.reconstruct.scan import read_points_csv
 
 HEADER = "line,index,x,y,z,nx,ny,nz"
 
@@ -115,7 +115,7 @@ def test_probe_radius_that_does_not_fit(csvs, tmp_path, capsys):
 
 def test_console_script_exit_code(csvs, tmp_path):
     bad = _bad(tmp_path, "line,index,x,y\n0,0,1,2\n")
-    proc = subprocess.run([sys.executable, "-m", "acquisition.cli", "reconstruct", str(bad),
+    proc = subprocess.run([sys.executable, "-m", "toothscan.cli", "reconstruct", str(bad),
                            "--probe-radius", "1", "-o", str(tmp_path / "o")],
                           capture_output=True, text=True, cwd=Path(__file__).parents[2])
     assert proc.returncode == 2

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geometry.errors import BadInput
-from reconstruct.live import LiveReconstruction, reconstruct_documents
-from reconstruct.pipeline import reconstruct
-from reconstruct.scan import Scan
+from toothscan.geometry.errors import BadInput
+from toothscan.reconstruct.live import LiveReconstruction, reconstruct_documents
+from toothscan.reconstruct.pipeline import reconstruct
+from toothscan.reconstruct.scan import Scan
 
 
 def _documents(flank, n_lines=8, m=15, rescan=3):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reconstruct.mesh import (
+from toothscan.reconstruct.mesh import (
     _min_angle,
     beyond_boundary,
     boundary_edges,
@@ -120,7 +120,7 @@ def test_beyond_boundary():
 
 def test_real_contact_line_strips(hypoid):
     """The 6 x 37 gear's 17 x 31 contact-line plan: every point once, no sliver, no flip."""
-    from geometry.planning import contact_line_plan
+    from toothscan.geometry.planning import contact_line_plan
 
     plan = contact_line_plan(hypoid, "convex", lines=17, points=31, probe_radius=1.0)
     pts = np.concatenate([ln.points for ln in plan.lines])

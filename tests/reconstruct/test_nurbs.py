@@ -7,7 +7,7 @@ import json
 import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 
-from reconstruct.nurbs import (
+from toothscan.reconstruct.nurbs import (
     NurbsSurface,
     averaged_knots,
     fair_surface,

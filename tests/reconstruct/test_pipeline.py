@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from geometry.errors import BadInput
-from reconstruct.deviations import FORM_TERMS, split_form
-from reconstruct.outputs import write_outputs
-from reconstruct.pipeline import Options, build_surface, compensate, evaluate, reconstruct
-from reconstruct.scan import Scan
-from reconstruct.synthetic import SyntheticFlank
 from tests.reconstruct.test_nurbs import reference_point
+from toothscan.geometry.errors import BadInput
+from toothscan.reconstruct.deviations import FORM_TERMS, split_form
+from toothscan.reconstruct.outputs import write_outputs
+from toothscan.reconstruct.pipeline import Options, build_surface, compensate, evaluate, reconstruct
+from toothscan.reconstruct.scan import Scan
+from toothscan.reconstruct.synthetic import SyntheticFlank
 
 
 def _scans(flank, sigma=3e-4, seed=1, radius=1.0, normals=True):
@@ -168,8 +168,8 @@ def test_lines_of_unequal_length(worn, with_flank):
 def test_dense_scans_keep_the_model_on_the_flank_between_lines() -> None:
     """Many points per line, few lines: knot spans must not get narrower than the line
     spacing and unsupported control points must not swing (once up to 300 µm off)."""
-    from reconstruct.pipeline import reconstruct as run
-    from reconstruct.synthetic import Patch, SyntheticFlank
+    from toothscan.reconstruct.pipeline import reconstruct as run
+    from toothscan.reconstruct.synthetic import Patch, SyntheticFlank
 
     flank = SyntheticFlank(form={"pressure_angle": 3e-3, "lengthwise_crowning": -4e-3},
                            patches=[Patch(0.35, -0.4, 0.45, 0.45, 0.008, edge=0.3),

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reconstruct.deviations import against_nominal
-from reconstruct.mesh import face_geometry, face_neighbours
-from reconstruct.pipeline import compensate
-from reconstruct.segment import noise_sigma, segment_improved, segment_papers, t_values
+from toothscan.reconstruct.deviations import against_nominal
+from toothscan.reconstruct.mesh import face_geometry, face_neighbours
+from toothscan.reconstruct.pipeline import compensate
+from toothscan.reconstruct.segment import noise_sigma, segment_improved, segment_papers, t_values
 
 
 def _setup(flank, seed):
@@ -62,7 +62,7 @@ def test_papers_regions_are_angle_components():
     x, y = np.meshgrid(np.linspace(-5, 5, 21), np.linspace(0, 8, 9))
     z = np.where(x > 0, np.tan(np.radians(10)) * x, 0.0)
     pts = np.c_[x.ravel(), y.ravel(), z.ravel()]
-    from reconstruct.mesh import triangulate_lines
+    from toothscan.reconstruct.mesh import triangulate_lines
 
     faces = triangulate_lines(pts, np.arange(10) * 21)
     seg = segment_papers(pts, faces, angle=np.radians(2), min_region=0.1)
@@ -77,7 +77,7 @@ def test_papers_regions_are_angle_components():
 @pytest.mark.parametrize("seed", [1, 2])
 def test_pipeline_segmentation_on_the_unworn_envelope(worn, unworn, seed):
     """The pipeline grows on the deviation from the one-sided form fit (plane reference)."""
-    from reconstruct.pipeline import build_surface
+    from toothscan.reconstruct.pipeline import build_surface
 
     f, p = worn.lines(17, 31)
     res = build_surface(worn.scan(f, p, 1.0, sigma=3e-4, seed=seed), 1.0, worn)

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geometry.errors import BadInput
-from simulator.faults import KINDS, FaultConfig
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.faults import KINDS, FaultConfig
 
 
 def test_parse_sets_rates_and_delay():

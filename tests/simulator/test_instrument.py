@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from sim_standin import nearest_on, standin_gear
 
-from drivers.instrument import Identity, Status
-from geometry.errors import BadInput
-from simulator.faults import FaultConfig
-from simulator.instrument import (
+from toothscan.drivers.instrument import Identity, Status
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import (
     ALARM_COLLISION,
     ALARM_NO_CONTACT,
     ALARM_NOT_HOMED,
@@ -23,7 +23,7 @@ from simulator.instrument import (
     SimInstrument,
     Timing,
 )
-from simulator.truth import rotation_z
+from toothscan.simulator.truth import rotation_z
 
 FLANKS = standin_gear()
 FAST = Timing(accel=None)

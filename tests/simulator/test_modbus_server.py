@@ -14,10 +14,10 @@ import pytest
 from ptys import ptys_held
 from pymodbus.client import ModbusTcpClient
 
-from geometry.design import load_design
-from simulator.faults import FaultConfig
-from simulator.instrument import SimInstrument, Timing
-from simulator.serve import SimServers
+from toothscan.geometry.design import load_design
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimInstrument, Timing
+from toothscan.simulator.serve import SimServers
 
 DESIGN = Path(__file__).resolve().parents[2] / "examples" / "hypoid-6x37.toml"
 MBPOLL = shutil.which("mbpoll")
@@ -82,7 +82,7 @@ def test_mbpoll_writes_a_home_command(sim):
 
 
 def test_ring_registers_hold_the_samples_as_documented(sim, design):
-    from geometry.flank import nominal_flank
+    from toothscan.geometry.flank import nominal_flank
 
     flank = nominal_flank(design, member="gear", side="convex")
     p, n = flank.evaluate(np.zeros(5), np.linspace(-0.5, 0.5, 5))

@@ -6,10 +6,10 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from sim_standin import standin_gear
 
-from geometry.errors import BadInput
-from simulator.scenarios import SCENARIOS, Scenario, get_scenario
-from simulator.truth import GroundTruth, TrueFlank
-from simulator.wear import WEAR_THRESHOLD, Deviation, FormError, Pits, Wear
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.scenarios import SCENARIOS, Scenario, get_scenario
+from toothscan.simulator.truth import GroundTruth, TrueFlank
+from toothscan.simulator.wear import WEAR_THRESHOLD, Deviation, FormError, Pits, Wear
 
 GRID = np.meshgrid(np.linspace(-1, 1, 201), np.linspace(-1, 1, 201), indexing="ij")
 SCAN = np.meshgrid(np.linspace(-1, 1, 17), np.linspace(-1, 1, 31), indexing="ij")

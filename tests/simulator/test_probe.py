@@ -6,11 +6,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sim_standin import nearest_on, standin_gear
 
-from geometry.flank import nominal_flank
-from simulator.probe import touch
-from simulator.scenarios import SCENARIOS
-from simulator.truth import TrueFlank
-from simulator.wear import Deviation
+from toothscan.geometry.flank import nominal_flank
+from toothscan.simulator.probe import touch
+from toothscan.simulator.scenarios import SCENARIOS
+from toothscan.simulator.truth import TrueFlank
+from toothscan.simulator.wear import Deviation
 
 FLANKS = standin_gear()
 

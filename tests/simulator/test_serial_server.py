@@ -13,13 +13,13 @@ import pytest
 import serial
 from ptys import ptys_held
 
-from drivers import serial_codec as sc
-from geometry.design import load_design
-from geometry.errors import BadInput
-from geometry.flank import nominal_flank
-from simulator.faults import FaultConfig
-from simulator.instrument import SimInstrument, Timing
-from simulator.serve import SimServers
+from toothscan.drivers import serial_codec as sc
+from toothscan.geometry.design import load_design
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.flank import nominal_flank
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimInstrument, Timing
+from toothscan.simulator.serve import SimServers
 
 DESIGN = Path(__file__).resolve().parents[2] / "examples" / "hypoid-6x37.toml"
 

@@ -9,7 +9,7 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from acquisition.store import RunStore
+from toothscan.acquisition.store import RunStore
 
 
 def _when(t: float | None) -> str:

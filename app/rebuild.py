@@ -11,12 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from acquisition.store import RunStore
-from geometry.design import Design, load_design
-from geometry.errors import BadInput
-from geometry.flank import NominalFlank, nominal_flank
-
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+from toothscan.acquisition.store import RunStore
+from toothscan.examples import designs
+from toothscan.geometry.design import Design, load_design
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.flank import NominalFlank, nominal_flank
 
 
 @dataclass
@@ -34,10 +33,8 @@ class Rebuilt:
 
 def find_design(design_hash: str) -> Design | None:
     """The shipped example design with this hash, if any (runs of the demo and of sim://)."""
-    for path in sorted(EXAMPLES.glob("*.toml")):
-        if path.name.endswith(".blank.toml"):
-            continue
-        design = load_design(path)
+    for path in designs():
+        design = load_design(str(path))
         if design.hash == design_hash:
             return design
     return None
@@ -64,7 +61,7 @@ def rebuild(store: RunStore, run: str, design_path: str | Path | None = None,
             tooth: int | None = None, flank: str | None = None,
             design: Design | None = None) -> Rebuilt:
     """Reconstruct one (tooth, flank) of a stored run exactly as the live consumer did."""
-    from reconstruct.live import reconstruct_documents
+    from toothscan.reconstruct.live import reconstruct_documents
 
     run_id = store.resolve(run)
     info = store.run(run_id)

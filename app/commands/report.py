@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import click
 
-from acquisition.commands._stored import stored_run_options
-from acquisition.rebuild import rebuild
-from acquisition.report import write_run_report
-from acquisition.store import RunStore
+from toothscan.acquisition.store import RunStore
+from toothscan.commands._stored import stored_run_options
+from toothscan.rebuild import rebuild
+from toothscan.report import write_run_report
 
 
 @click.command()

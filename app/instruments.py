@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from acquisition.engine import identify
-from drivers.instrument import Instrument, InstrumentError
-from drivers.urls import open_instrument as open_driver
-from drivers.urls import register_scheme
-from geometry.errors import BadInput
+from toothscan.acquisition.engine import identify
+from toothscan.drivers.instrument import Instrument, InstrumentError
+from toothscan.drivers.urls import open_instrument as open_driver
+from toothscan.drivers.urls import register_scheme
+from toothscan.geometry.errors import BadInput
 
 
 def open_instrument(url: str) -> Instrument:
     """The (unconnected) instrument for ``url``; BadInput for an unknown scheme or bad options."""
-    from acquisition.sim import SimAdapter
+    from toothscan.simulator.local import SimAdapter
 
     register_scheme("sim", SimAdapter.from_url)
     return open_driver(url)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from drivers.instrument import InstrumentError
+from toothscan.drivers.instrument import InstrumentError
 
 
 @click.command()
@@ -16,7 +16,7 @@ def instrument(url: str, action: str) -> None:
     URL: serial:///dev/ttyUSB0?baud=115200, socket://HOST:PORT, modbus+tcp://HOST:PORT?unit=1,
     modbus+rtu:///dev/ttyUSB1?baud=115200, modbus+rtu://socket://HOST:PORT or sim://?...
     """
-    from acquisition.instruments import open_instrument
+    from toothscan.instruments import open_instrument
 
     inst = open_instrument(url)
     try:

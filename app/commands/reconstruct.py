@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
 
 @click.command()
@@ -35,10 +35,10 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
                 flank: str, validation: Path | None, segmentation: str,
                 tolerance: float | None, flip_normals: bool, output: Path, step: bool) -> None:
     """Build the NURBS model, wear segmentation, deviation maps and report of POINTS.csv."""
-    from reconstruct.outputs import write_outputs
-    from reconstruct.pipeline import Options
-    from reconstruct.pipeline import reconstruct as run
-    from reconstruct.scan import read_points_csv
+    from toothscan.reconstruct.outputs import write_outputs
+    from toothscan.reconstruct.pipeline import Options
+    from toothscan.reconstruct.pipeline import reconstruct as run
+    from toothscan.reconstruct.scan import read_points_csv
 
     if not math.isfinite(probe_radius) or probe_radius < 0:
         raise BadInput(f"--probe-radius {probe_radius!r}: expected a number of mm >= 0")
@@ -48,8 +48,8 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
     val = read_points_csv(validation, min_lines=1) if validation is not None else None
     nominal = None
     if design_path is not None:
-        from geometry.design import load_design
-        from geometry.flank import nominal_flank
+        from toothscan.geometry.design import load_design
+        from toothscan.geometry.flank import nominal_flank
 
         nominal = nominal_flank(load_design(design_path), member=member, side=flank)
     opts = Options(segmentation=segmentation, flip=flip_normals,

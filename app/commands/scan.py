@@ -6,12 +6,12 @@ import sys
 
 import click
 
-from acquisition.engine import RunResult
-from acquisition.instruments import connect_instrument
-from acquisition.run import run_scan, select_tooth
-from acquisition.store import RunStore
-from geometry.errors import BadInput
-from geometry.plan import ScanPlan
+from toothscan.acquisition.engine import RunResult
+from toothscan.acquisition.store import RunStore
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.plan import ScanPlan
+from toothscan.instruments import connect_instrument
+from toothscan.run import run_scan, select_tooth
 
 EXIT_CODES = {"success": 0, "fail": 1, "abort": 130}
 

@@ -11,15 +11,15 @@ from typing import Any
 
 import numpy as np
 
-from acquisition.documents import Subscriber
-from acquisition.engine import RunEngine, RunResult
-from acquisition.interrupt import ctrl_c_stops
-from acquisition.jsonl import JsonlWriter
-from acquisition.progress import ProgressDisplay
-from acquisition.store import ResumeState, RunStore
-from drivers.instrument import Instrument
-from geometry.errors import BadInput
-from geometry.plan import ScanPlan
+from toothscan.acquisition.documents import Subscriber
+from toothscan.acquisition.engine import RunEngine, RunResult
+from toothscan.acquisition.jsonl import JsonlWriter
+from toothscan.acquisition.store import ResumeState, RunStore
+from toothscan.drivers.instrument import Instrument
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.plan import ScanPlan
+from toothscan.interrupt import ctrl_c_stops
+from toothscan.progress import ProgressDisplay
 
 
 def run_scan(

@@ -13,8 +13,8 @@ import html
 from pathlib import Path
 from typing import Any
 
-from acquisition.rebuild import Rebuilt
-from geometry.plan import ScanPlan
+from toothscan.geometry.plan import ScanPlan
+from toothscan.rebuild import Rebuilt
 
 # The papers' Table 4 after 5000 km (area-weighted interpolation, their method).
 PAPERS_5000KM = {
@@ -69,14 +69,14 @@ def comparison_rows(summary: dict[str, Any]) -> list[list[str]]:
 
 def write_run_report(built: Rebuilt, out_dir: str | Path) -> dict[str, Path]:
     """Reconstruction outputs plus the run report (report.html) in ``out_dir``."""
-    from reconstruct.outputs import write_json, write_outputs
+    from toothscan.reconstruct.outputs import write_json, write_outputs
 
     out = Path(out_dir)
     files = write_outputs(built.result, out)
     info = built.info
     plan = ScanPlan.from_dict(info["plan"], "stored plan") if info.get("plan") else None
     if plan is not None and built.design is not None:
-        from acquisition.plan_plot import plot_plan
+        from toothscan.plan_plot import plot_plan
 
         files["plan_png"] = out / "plan.png"
         plot_plan(plan, built.design, files["plan_png"])

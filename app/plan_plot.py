@@ -10,11 +10,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from geometry.blank import AxialMap, axial_coordinates  # noqa: E402
-from geometry.design import Design  # noqa: E402
-from geometry.flank import nominal_flank  # noqa: E402
-from geometry.plan import ScanPlan  # noqa: E402
-from geometry.planning import ContactAngleField  # noqa: E402
+from toothscan.geometry.blank import AxialMap, axial_coordinates  # noqa: E402
+from toothscan.geometry.design import Design  # noqa: E402
+from toothscan.geometry.flank import nominal_flank  # noqa: E402
+from toothscan.geometry.plan import ScanPlan  # noqa: E402
+from toothscan.geometry.planning import ContactAngleField  # noqa: E402
 
 
 def plot_plan(plan: ScanPlan, design: Design, path: str | Path) -> None:

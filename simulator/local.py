@@ -2,7 +2,7 @@
 
 ``sim://?scenario=severe&seed=1&noise_um=0.3&design=PATH&probe_radius=1&member=gear``
 ``&faults=alarm=1e-3,stuck=1e-4&accel=0&scan_speed=10&sample_rate=50&axis_speed=50``
-(every option optional; the design defaults to ``examples/hypoid-6x37.toml``; the timing
+(every option optional; the design defaults to the shipped example ``hypoid-6x37.toml``; the timing
 options are those of :class:`simulator.instrument.Timing`, ``accel=0`` runs without delays).
 """
 
@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers.instrument import (
+from toothscan.drivers.instrument import (
     Identity,
     Instrument,
     InstrumentAlarm,
@@ -23,13 +22,15 @@ from drivers.instrument import (
     SampleBatch,
     Status,
 )
-from drivers.urls import parse_url
-from geometry.design import load_design
-from geometry.errors import BadInput
-from simulator.faults import FaultConfig
-from simulator.instrument import SimAborted, SimAlarm, SimInstrument, Timing
+from toothscan.drivers.urls import parse_url
+from toothscan.examples import DEFAULT_DESIGN as EXAMPLE_DESIGN
+from toothscan.examples import example
+from toothscan.geometry.design import load_design
+from toothscan.geometry.errors import BadInput
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimAborted, SimAlarm, SimInstrument, Timing
 
-DEFAULT_DESIGN = Path(__file__).resolve().parents[1] / "examples" / "hypoid-6x37.toml"
+DEFAULT_DESIGN = str(example(EXAMPLE_DESIGN))
 BATCH = 256  # samples per batch at most
 BATCH_S = 0.05  # a batch is sent at the latest this long after its first sample
 TIMING = ("accel", "scan_speed", "sample_rate", "axis_speed")

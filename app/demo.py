@@ -18,16 +18,18 @@ from typing import Any
 
 import numpy as np
 
-from acquisition.instruments import connect_instrument
-from acquisition.rebuild import EXAMPLES, rebuild
-from acquisition.report import write_run_report
-from acquisition.run import run_scan
-from acquisition.store import RunStore
-from geometry.design import load_design
-from geometry.flank import nominal_flank
-from geometry.planning import contact_line_plan
+from toothscan.acquisition.store import RunStore
+from toothscan.examples import DEFAULT_DESIGN as EXAMPLE_DESIGN
+from toothscan.examples import example
+from toothscan.geometry.design import load_design
+from toothscan.geometry.flank import nominal_flank
+from toothscan.geometry.planning import contact_line_plan
+from toothscan.instruments import connect_instrument
+from toothscan.rebuild import rebuild
+from toothscan.report import write_run_report
+from toothscan.run import run_scan
 
-DEFAULT_DESIGN = EXAMPLES / "hypoid-6x37.toml"
+DEFAULT_DESIGN = str(example(EXAMPLE_DESIGN))
 
 
 @dataclass
@@ -58,7 +60,7 @@ def add_ground_truth(result: Any, validation: Any, sim: Any, flank: Any) -> None
     """Score the model against the simulator's true flank (only a simulator knows it): the
     error of both methods at the validation lines and the segmentation's intersection over
     union with the true wear labels, added to ``result.summary``."""
-    from reconstruct.pipeline import evaluate
+    from toothscan.reconstruct.pipeline import evaluate
 
     side = flank.side
 
@@ -83,9 +85,9 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
              probe_radius: float = 1.0, progress: bool = True,
              say: Callable[[str], None] = print) -> DemoResult:
     """Run the whole job; returns what it did and where it wrote it."""
-    from reconstruct.live import LiveReconstruction
-    from simulator.instrument import SimInstrument, Timing
-    from simulator.serve import SimServers
+    from toothscan.reconstruct.live import LiveReconstruction
+    from toothscan.simulator.instrument import SimInstrument, Timing
+    from toothscan.simulator.serve import SimServers
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import click
 
-from acquisition.csvio import export_csv, import_csv
-from acquisition.jsonl import JsonlWriter, read_jsonl
-from acquisition.store import RunStore
-from geometry.errors import BadInput
+from toothscan.acquisition.jsonl import JsonlWriter, read_jsonl
+from toothscan.acquisition.store import RunStore
+from toothscan.csvio import export_csv, import_csv
+from toothscan.geometry.errors import BadInput
 
 
 @click.command()

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import click
 
-from geometry.derive import derive_design
-from geometry.design import load_design, parse_design, read_toml, to_toml
-from geometry.flank import nominal_flank
-from geometry.planning import zone_summary
+from toothscan.geometry.derive import derive_design
+from toothscan.geometry.design import load_design, parse_design, read_toml, to_toml
+from toothscan.geometry.flank import nominal_flank
+from toothscan.geometry.planning import zone_summary
 
 
 @click.group()

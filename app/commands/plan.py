@@ -7,9 +7,9 @@ from pathlib import Path
 
 import click
 
-from geometry.design import load_design
-from geometry.errors import BadInput
-from geometry.planning import contact_line_plan, grid_plan
+from toothscan.geometry.design import load_design
+from toothscan.geometry.errors import BadInput
+from toothscan.geometry.planning import contact_line_plan, grid_plan
 
 
 def _teeth(text: str) -> list[int]:
@@ -70,7 +70,7 @@ def plan(design_path: Path, member: str, flank: str, kind: str, n_lines: int, n_
                f"{scan.n_targets} targets, probe radius {probe_radius:g} mm "
                f"({elapsed * 1000:.0f} ms) -> {output}")
     if plot is not None:
-        from acquisition.plan_plot import plot_plan
+        from toothscan.plan_plot import plot_plan
 
         plot_plan(scan, design, plot)
         click.echo(f"picture: {plot}")

@@ -10,9 +10,9 @@ import sys
 
 import click
 
-from geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput
 
-# (module under acquisition.commands, command name): each module owns its subcommand(s).
+# (module under toothscan.commands, command name): each module owns its subcommand(s).
 COMMANDS: list[tuple[str, str]] = [
     ("plan", "plan"),
     ("design", "design"),
@@ -40,7 +40,7 @@ class ToothscanGroup(click.Group):
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
         for module, name in COMMANDS:
             if name == cmd_name:
-                mod = importlib.import_module(f"acquisition.commands.{module}")
+                mod = importlib.import_module(f"toothscan.commands.{module}")
                 return next(obj for obj in vars(mod).values()
                             if isinstance(obj, click.Command) and obj.name == name)
         return None

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import FrameType
 
-from acquisition.engine import RunEngine
+from toothscan.acquisition.engine import RunEngine
 
 
 @contextmanager

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import click
 
-from acquisition.commands._stored import stored_run_options
-from acquisition.rebuild import rebuild
-from acquisition.store import RunStore
+from toothscan.acquisition.store import RunStore
+from toothscan.commands._stored import stored_run_options
+from toothscan.rebuild import rebuild
 
 
 @click.command()
@@ -16,7 +16,7 @@ from acquisition.store import RunStore
 def reprocess(run: str, db: str, output: str, design_path: str | None, tooth: int | None,
               flank: str | None) -> None:
     """Rebuild the model of a stored run from its documents (the live path, offline)."""
-    from reconstruct.outputs import write_outputs
+    from toothscan.reconstruct.outputs import write_outputs
 
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)

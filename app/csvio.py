@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from acquisition.documents import new_run_id
-from acquisition.store import LineInfo, RunStore
-from geometry.errors import BadInput
+from toothscan.acquisition.documents import new_run_id
+from toothscan.acquisition.store import LineInfo, RunStore
+from toothscan.geometry.errors import BadInput
 
 REQUIRED = ("line", "index", "x", "y", "z")
 NORMALS = ("nx", "ny", "nz")

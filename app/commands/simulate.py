@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-from geometry.design import load_design
-from geometry.errors import BadInput
+from toothscan.geometry.design import load_design
+from toothscan.geometry.errors import BadInput
 
 
 @click.command()
@@ -44,9 +44,9 @@ def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um:
              modbus_rtu: tuple[str, ...], unit: int, baud: int, no_pacing: bool, faults: str,
              accel: float) -> None:
     """Serve a simulated instrument; print one endpoint per line; stop on SIGINT or SIGTERM."""
-    from simulator.faults import FaultConfig
-    from simulator.instrument import SimInstrument, Timing
-    from simulator.serve import SimServers
+    from toothscan.simulator.faults import FaultConfig
+    from toothscan.simulator.instrument import SimInstrument, Timing
+    from toothscan.simulator.serve import SimServers
 
     if not (serial or modbus_tcp or modbus_rtu):
         raise BadInput("simulate: give at least one of --serial, --modbus-tcp, --modbus-rtu")

@@ -8,7 +8,7 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from acquisition.report import comparison_rows
+from toothscan.report import comparison_rows
 
 
 def print_comparison(summary: dict, title: str, console: Console) -> None:
@@ -36,7 +36,7 @@ def demo(output: Path, lines: int, points: int, validation_lines: int, scenario:
          accel: float) -> None:
     """Simulator on a pty and Modbus TCP, contact-line plan, serial scan with live
     reconstruction, SQLite store, offline reprocessing, report."""
-    from acquisition.demo import run_demo
+    from toothscan.demo import run_demo
 
     console = Console(width=max(Console().width, 100))
     res = run_demo(output, lines=lines, points=points, validation=validation_lines,

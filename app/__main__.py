@@ -1,0 +1,5 @@
+"""``python -m toothscan``: the command line."""
+
+from toothscan.cli import main
+
+main()
