@@ -1,8 +1,9 @@
 """The document stream of a run: names, subscribers, and conversion to and from JSON.
 
 A document is ``(name, doc)`` with ``doc`` a dict (see ``docs/interfaces.md``). In process,
-``samples`` documents carry numpy arrays; :func:`to_json` turns them into lists and
-:func:`from_json` turns them back, exactly (floats round-trip through ``repr``).
+``samples`` documents carry numpy arrays; :func:`to_json` turns them into lists (floats
+round-trip exactly through ``repr``). :class:`DocumentRouter` is the base of every consumer
+that handles documents by name (the run store's writer, live reconstruction).
 """
 
 from __future__ import annotations
@@ -11,9 +12,10 @@ import json
 import secrets
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 Subscriber = Callable[[str, dict[str, Any]], None]
 
@@ -32,6 +34,8 @@ def to_jsonable(doc: dict[str, Any]) -> dict[str, Any]:
 
 
 def _plain(value: Any) -> Any:
+    import numpy as np
+
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -50,6 +54,8 @@ def to_json(name: str, doc: dict[str, Any]) -> str:
 
 def samples_arrays(doc: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ``seq`` (int64), ``index`` (int32) and ``xyz`` ((k, 3)) arrays of a samples doc."""
+    import numpy as np
+
     seq = np.asarray(doc["seq"], dtype=np.int64).reshape(-1)
     index = np.asarray(doc["index"], dtype=np.int32).reshape(-1)
     xyz = np.asarray(doc["xyz"], dtype=float).reshape(-1, 3)
@@ -65,6 +71,38 @@ REQUIRED: dict[str, tuple[str, ...]] = {
     "fault": ("run_id", "line_id", "kind", "command", "detail", "action", "time"),
     "stop": ("run_id", "exit_status", "reason", "time", "n_lines", "n_samples"),
 }
+
+
+
+class DocumentRouter:
+    """A subscriber that calls ``self.on_<name>(doc)`` for each ``(name, doc)`` it receives.
+
+    The handlers here do nothing, so a subclass defines only those it needs; a name that is
+    not a document of the stream raises ValueError.
+    """
+
+    def __call__(self, name: str, doc: dict[str, Any]) -> None:
+        if name not in REQUIRED:
+            raise ValueError(f"unknown document name {name!r}")
+        getattr(self, f"on_{name}")(doc)
+
+    def on_start(self, doc: dict[str, Any]) -> None:
+        """The run (or a resumed session of it) starts."""
+
+    def on_line_start(self, doc: dict[str, Any]) -> None:
+        """An attempt of a line starts."""
+
+    def on_samples(self, doc: dict[str, Any]) -> None:
+        """A batch of samples of the attempt in flight."""
+
+    def on_line_end(self, doc: dict[str, Any]) -> None:
+        """The attempt in flight is complete: the checkpoint."""
+
+    def on_fault(self, doc: dict[str, Any]) -> None:
+        """A fault and what was done about it."""
+
+    def on_stop(self, doc: dict[str, Any]) -> None:
+        """The session ends with its exit status."""
 
 
 def check_document(name: Any, doc: Any) -> None:
@@ -84,6 +122,8 @@ def check_document(name: Any, doc: Any) -> None:
         ):
             raise ValueError(f"{name} document: {key} = {doc[key]!r} is not an integer")
     if name == "samples":
+        import numpy as np
+
         try:
             seq, index, xyz = samples_arrays(doc)
         except (TypeError, ValueError):
@@ -98,4 +138,6 @@ def check_document(name: Any, doc: Any) -> None:
 
 
 def _is_int(value: Any) -> bool:
+    import numpy as np
+
     return isinstance(value, int | np.integer) and not isinstance(value, bool)

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from toothscan.acquisition.documents import Subscriber, new_run_id
-from toothscan.acquisition.store import ResumeState
+from toothscan.acquisition.resume import ResumeState
 from toothscan.drivers.instrument import (
     ConnectionLost,
     FaultEvent,
@@ -129,7 +129,7 @@ class RunEngine:
         if abs(identity.probe_radius - plan.probe_radius) > RADIUS_TOLERANCE:
             raise BadInput(f"plan probe radius {plan.probe_radius} mm does not match the probe of "
                            f"{self.instrument.url} ({identity.probe_radius} mm)")
-        design_hash = getattr(self.instrument, "design_hash", "")
+        design_hash = identity.design_hash
         if plan.design_hash and design_hash and plan.design_hash != design_hash:
             raise BadInput(f"plan was made for design {plan.design_hash[:12]}, but "
                            f"{self.instrument.url} holds design {design_hash[:12]}")

@@ -1,5 +1,5 @@
 """``python -m toothscan``: the command line."""
 
-from toothscan.cli import main
+from toothscan.cli import entry
 
-main()
+entry()

@@ -6,44 +6,52 @@ Exit codes: 0 success, 1 run failed, 2 bad input (one line on stderr, no traceba
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import click
 
 from toothscan.geometry.errors import BadInput
 
-# (module under toothscan.commands, command name): each module owns its subcommand(s).
-COMMANDS: list[tuple[str, str]] = [
-    ("plan", "plan"),
-    ("design", "design"),
-    ("scan", "scan"),
-    ("scan", "resume"),
-    ("runs", "runs"),
-    ("runs", "show"),
-    ("transfer", "export"),
-    ("transfer", "import"),
-    ("reprocess", "reprocess"),
-    ("simulate", "simulate"),
-    ("instrument", "instrument"),
-    ("reconstruct", "reconstruct"),
-    ("demo", "demo"),
-    ("report", "report"),
+# (module under toothscan.commands, command name, one-line help): each module owns its
+# subcommand(s); the help is here so that ``toothscan --help`` imports none of them (a test
+# checks it against each command's own help).
+COMMANDS: list[tuple[str, str, str]] = [
+    ("plan", "plan", "Plan a scan of a design's flank along contact lines or on a grid."),
+    ("design", "design", "Design files: derive machine settings, check a design."),
+    ("scan", "scan", "Scan a plan on an instrument into a run store."),
+    ("scan", "resume", "Continue an interrupted, aborted or failed run."),
+    ("runs", "runs", "List the runs of a store."),
+    ("runs", "show", "Show one run: summary, sessions, lines and faults."),
+    ("transfer", "export", "Export a run as CSV or JSONL."),
+    ("transfer", "import", "Import a run from JSONL or CSV."),
+    ("reprocess", "reprocess", "Rebuild a stored run offline: model, files and report."),
+    ("simulate", "simulate", "Serve a simulated instrument until stopped."),
+    ("instrument", "instrument", "Identify an instrument, show its status, or home it."),
+    ("reconstruct", "reconstruct", "Reconstruct a scan given as a points CSV."),
+    ("demo", "demo", "The whole job on the embedded defaults, end to end."),
+    ("report", "report", "Rebuild a stored run offline and write its report."),
 ]
 
 
 class ToothscanGroup(click.Group):
-    """Loads subcommands lazily so ``toothscan --help`` stays fast."""
+    """Loads subcommands lazily so that ``toothscan --help`` stays fast."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return sorted(name for _, name in COMMANDS)
+        return sorted(name for _, name, _ in COMMANDS)
 
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
-        for module, name in COMMANDS:
+        for module, name, _ in COMMANDS:
             if name == cmd_name:
                 mod = importlib.import_module(f"toothscan.commands.{module}")
                 return next(obj for obj in vars(mod).values()
                             if isinstance(obj, click.Command) and obj.name == name)
         return None
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = sorted((name, text) for _, name, text in COMMANDS)
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
 
 
 @click.group(cls=ToothscanGroup)
@@ -52,22 +60,42 @@ def cli() -> None:
     """toothscan: scan hypoid and spiral bevel gear flanks and build their digital real surface."""
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Console entry point: maps BadInput to a one-line message and exit code 2."""
+def run(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit code. BadInput is one line on stderr and exit
+    code 2, an abort 130; a command's own ``SystemExit`` gives its code."""
     try:
         cli.main(args=argv, prog_name="toothscan", standalone_mode=False)
     except BadInput as exc:
         click.echo(f"toothscan: error: {exc}", err=True)
-        sys.exit(2)
+        return 2
     except click.exceptions.Abort:
         click.echo("toothscan: aborted", err=True)
-        sys.exit(130)
+        return 130
     except click.ClickException as exc:
         exc.show()
-        sys.exit(2 if exc.exit_code in (1, 2) else exc.exit_code)
+        return 2 if exc.exit_code in (1, 2) else exc.exit_code
     except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
+        return exc.exit_code
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The command line in this process: raises SystemExit with the exit code."""
+    sys.exit(run(argv))
+
+
+def entry() -> None:
+    """The ``toothscan`` console script: runs the command line, flushes, and leaves without
+    tearing the interpreter down (numpy's, scipy's and trimesh's module teardown costs about
+    0.1 s of a 1 s command). Every command has closed its files, stores and servers by the
+    time it returns, and nothing toothscan uses relies on atexit handlers."""
+    code = run()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":
-    main()
+    entry()

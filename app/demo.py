@@ -1,4 +1,4 @@
-"""The end-to-end demo on the embedded defaults (the source papers' 6 x 37 hypoid gear).
+"""The end-to-end demo on the embedded defaults (the source paper's 6 x 37 hypoid gear).
 
 Starts the simulated instrument behind a real pseudo-terminal (serial protocol) and a Modbus
 TCP port on 127.0.0.1, plans the gear's convex flank along contact lines (plus validation
@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,8 +26,16 @@ from toothscan.geometry.flank import nominal_flank
 from toothscan.geometry.planning import contact_line_plan
 from toothscan.instruments import connect_instrument
 from toothscan.rebuild import rebuild
-from toothscan.report import write_run_report
+from toothscan.report import write_report
 from toothscan.run import run_scan
+
+if TYPE_CHECKING:
+    from toothscan.geometry.flank import NominalFlank
+    from toothscan.reconstruct.nurbs import NurbsSurface
+    from toothscan.reconstruct.pipeline import Result
+    from toothscan.reconstruct.scan import Scan
+    from toothscan.simulator.instrument import SimInstrument
+
 
 DEFAULT_DESIGN = str(example(EXAMPLE_DESIGN))
 
@@ -44,7 +52,7 @@ class DemoResult:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def model_difference(a: Any, b: Any) -> float:
+def model_difference(a: NurbsSurface, b: NurbsSurface) -> float:
     """Largest difference between two NURBS models: knots, weights and control points (mm)."""
     da, db = a.to_dict(), b.to_dict()
     diffs = [0.0]
@@ -56,7 +64,8 @@ def model_difference(a: Any, b: Any) -> float:
     return max(diffs)
 
 
-def add_ground_truth(result: Any, validation: Any, sim: Any, flank: Any) -> None:
+def add_ground_truth(result: Result, validation: Scan | None, sim: SimInstrument,
+                     flank: NominalFlank) -> None:
     """Score the model against the simulator's true flank (only a simulator knows it): the
     error of both methods at the validation lines and the segmentation's intersection over
     union with the true wear labels, added to ``result.summary``."""
@@ -65,8 +74,8 @@ def add_ground_truth(result: Any, validation: Any, sim: Any, flank: Any) -> None
     side = flank.side
 
     def truth(points: np.ndarray) -> np.ndarray:
-        _, _, f, p, d = flank.project(points)
-        return d - sim.truth.deviation(f, p, side)
+        proj = flank.project(points)
+        return proj.distance - sim.truth.deviation(proj.face, proj.profile, side)
 
     if validation is not None:
         metrics = evaluate(result, validation, truth, flank)
@@ -85,7 +94,7 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
              probe_radius: float = 1.0, progress: bool = True,
              say: Callable[[str], None] = print) -> DemoResult:
     """Run the whole job; returns what it did and where it wrote it."""
-    from toothscan.reconstruct.live import LiveReconstruction
+    from toothscan.live import LiveReconstruction
     from toothscan.simulator.instrument import SimInstrument, Timing
     from toothscan.simulator.serve import SimServers
 
@@ -139,7 +148,7 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
         built = rebuild(store, run.run_id, design=design)
         diff = model_difference(live.result.model, built.result.model)
         add_ground_truth(built.result, live.scan(validation=True), sim, flank)
-        files = write_run_report(built, out)
+        files = write_report(built.result, out, built=built)
     clock["offline_s"] = time.perf_counter() - t2
     files["db"], files["jsonl"], files["plan"] = db, out / "run.jsonl", out / "plan.json"
     clock["total_s"] = time.perf_counter() - t0

@@ -11,9 +11,9 @@ from toothscan.geometry.errors import BadInput
 
 def open_instrument(url: str) -> Instrument:
     """The (unconnected) instrument for ``url``; BadInput for an unknown scheme or bad options."""
-    from toothscan.simulator.local import SimAdapter
+    from toothscan.simulator.url import open_sim
 
-    register_scheme("sim", SimAdapter.from_url)
+    register_scheme("sim", open_sim)
     return open_driver(url)
 
 

@@ -9,13 +9,16 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from toothscan.acquisition.store import RunStore
 from toothscan.examples import designs
 from toothscan.geometry.design import Design, load_design
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.flank import NominalFlank, nominal_flank
+
+if TYPE_CHECKING:
+    from toothscan.reconstruct.pipeline import Result
 
 
 @dataclass
@@ -27,7 +30,7 @@ class Rebuilt:
     tooth: int
     flank: str
     design: Design | None
-    result: Any  # reconstruct.pipeline.Result
+    result: Result
     validation: set[int]
 
 
@@ -61,7 +64,7 @@ def rebuild(store: RunStore, run: str, design_path: str | Path | None = None,
             tooth: int | None = None, flank: str | None = None,
             design: Design | None = None) -> Rebuilt:
     """Reconstruct one (tooth, flank) of a stored run exactly as the live consumer did."""
-    from toothscan.reconstruct.live import reconstruct_documents
+    from toothscan.live import reconstruct_documents
 
     run_id = store.resolve(run)
     info = store.run(run_id)

@@ -1,9 +1,11 @@
-"""The run report: a static ``report.html`` with everything a metrology engineer hands on.
+"""The report: one static ``report.html`` for every reconstruction (``reconstruct``,
+``reprocess``, ``report`` and ``demo`` all write it with :func:`write_report`).
 
 Design and plan summary with the plan picture, the deviation topography (face x profile, µm)
 with the five form terms, the wear segmentation with its area ratio, the comparison table in
-the form of the papers' Table 4, the error plots, and the run's faults and timings. It sits
-beside the reconstruction outputs (model.json, mesh.ply, ...) and links them.
+the form of the source paper's Table 4 (docs/reconstruction.md, Source), the error plots,
+and, for a stored run, its sessions, faults and line timings. It sits beside the
+reconstruction's data files (model.json, mesh.ply, ...) and links them.
 """
 
 from __future__ import annotations
@@ -11,12 +13,15 @@ from __future__ import annotations
 import datetime
 import html
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from toothscan.geometry.plan import ScanPlan
-from toothscan.rebuild import Rebuilt
 
-# The papers' Table 4 after 5000 km (area-weighted interpolation, their method).
+if TYPE_CHECKING:
+    from toothscan.rebuild import Rebuilt
+    from toothscan.reconstruct.pipeline import Result
+
+# The source paper's Table 4 after 5000 km (area-weighted interpolation, its method).
 PAPERS_5000KM = {
     "points": ("135", "231"),
     "meshes": ("112", "314"),
@@ -55,7 +60,8 @@ def _cell(key: str, value: Any) -> str:
 
 
 def comparison_rows(summary: dict[str, Any]) -> list[list[str]]:
-    """Rows of the Table-4 comparison: label, baseline, toothscan, papers (baseline / theirs)."""
+    """Rows of the Table-4 comparison: label, baseline, toothscan, the source paper (baseline /
+    its method)."""
     rows = []
     for key, label in ROWS:
         base, ours = summary["baseline"].get(key), summary["toothscan"].get(key)
@@ -67,23 +73,31 @@ def comparison_rows(summary: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
-def write_run_report(built: Rebuilt, out_dir: str | Path) -> dict[str, Path]:
-    """Reconstruction outputs plus the run report (report.html) in ``out_dir``."""
+def write_report(result: Result, out_dir: str | Path, *, built: Rebuilt | None = None,
+                 source: str = "", step: bool = False) -> dict[str, Path]:
+    """The reconstruction's data files, its pictures and the one report page (report.html) in
+    ``out_dir``; ``built`` is the stored run it came from (None for a points CSV, named by
+    ``source``). Every command that reconstructs writes this same page."""
+    from toothscan.maps import result_maps
     from toothscan.reconstruct.outputs import write_json, write_outputs
 
     out = Path(out_dir)
-    files = write_outputs(built.result, out)
-    info = built.info
-    plan = ScanPlan.from_dict(info["plan"], "stored plan") if info.get("plan") else None
-    if plan is not None and built.design is not None:
-        from toothscan.plan_plot import plot_plan
+    files = write_outputs(result, out, step=step)
+    files.update(result_maps(result, out))
+    plan = None
+    if built is not None:
+        info = built.info
+        if info.get("plan"):
+            plan = ScanPlan.from_dict(info["plan"], "stored plan")
+        if plan is not None and built.design is not None:
+            from toothscan.plots import plot_plan
 
-        files["plan_png"] = out / "plan.png"
-        plot_plan(plan, built.design, files["plan_png"])
-    files["run"] = out / "run.json"
-    write_json(files["run"], {k: v for k, v in info.items() if k != "plan"})
+            files["plan_png"] = out / "plan.png"
+            plot_plan(plan, built.design, files["plan_png"])
+        files["run"] = out / "run.json"
+        write_json(files["run"], {k: v for k, v in info.items() if k != "plan"})
     files["report"] = out / "report.html"
-    files["report"].write_text(_html(built, plan, files))
+    files["report"].write_text(_html(result, built, source, plan, files))
     return files
 
 
@@ -108,89 +122,110 @@ def _when(t: float | None) -> str:
     return datetime.datetime.fromtimestamp(t, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
-def _html(built: Rebuilt, plan: ScanPlan | None, files: dict[str, Path]) -> str:
-    info, result = built.info, built.result
+def _html(result: Result, built: Rebuilt | None, source: str, plan: ScanPlan | None,
+          files: dict[str, Path]) -> str:
     summary = result.summary
-    sessions = [[s["session"], _when(s["started"]), _when(s["stopped"]), s["exit_status"] or
-                 "running", s["reason"] or "", s["instrument"].get("model", ""),
-                 s["instrument"].get("firmware", "")] for s in info["sessions"]]
-    attempts = info["attempts"]
-    committed = [a for a in attempts if a["status"] == "committed"]
-    total = sum(a["ended"] - a["started"] for a in attempts if a["ended"] is not None)
-    timing_rows = [[a["line_id"], a["attempt"], a["status"], a["samples"],
-                    "—" if a["ended"] is None else f"{a['ended'] - a['started']:.2f}"]
-                   for a in attempts]
-    faults = [[f["line_id"] if f["line_id"] is not None else "—", f["kind"], f["command"],
-               f["detail"], f["action"]] for f in info["faults"]]
-    design = built.design
-    plan_rows = []
-    if plan is not None:
-        measure = [ln for ln in plan.lines if ln.role == "measure"]
-        plan_rows = [["kind", plan.kind], ["member, flank", f"{plan.member}, {plan.flank}"],
-                     ["measure lines", f"{len(measure)} × {len(measure[0]) if measure else 0}"],
-                     ["validation lines", str(len(plan.lines) - len(measure))],
-                     ["probe radius", f"{plan.probe_radius:g} mm"], ["teeth", str(plan.teeth)]]
-    design_rows = [["design", design.name if design else "(not available)"],
-                   ["design hash", info["design_hash"][:16] or "—"]]
-    if design is not None:
-        b = design.gear.blank
-        design_rows += [["gear × pinion teeth", f"{b.teeth} × {design.pinion.blank.teeth}"],
-                        ["offset", f"{design.offset:g} mm"],
-                        ["gear method", b.method]]
-    form = [[k.replace("_", " "), f"{v:.3f}"] for k, v in summary["form_terms_um"].items()]
-    images = {k: files[k].name for k in ("plan_png", "deviation_png", "segmentation_png",
-                                         "errors_png") if k in files}
+    images = {k: files[k].name for k in ("plan_png", "deviation_map", "segmentation_map",
+                                         "errors_map") if k in files}
 
     def img(key: str) -> str:
         return f'<p><img src="{images[key]}" alt="{key}"></p>' if key in images else ""
 
     links = "".join(f'<li><a href="{html.escape(p.name)}">{html.escape(p.name)}</a></li>'
                     for k, p in files.items() if k != "report")
-    part = info.get("part") or {}
+    title = f"run {built.run_id}" if built is not None else Path(source).name or "scan"
+    form = [[k.replace("_", " "), f"{v:.3f}"] for k, v in summary["form_terms_um"].items()]
     return f"""<!doctype html>
-<html><head><meta charset="utf-8"><title>toothscan report {html.escape(built.run_id)}</title>
+<html><head><meta charset="utf-8"><title>toothscan report {html.escape(title)}</title>
 <style>
 body {{ font-family: sans-serif; margin: 2em; max-width: 1200px; }}
 table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
 td, th {{ padding: 3px 10px; border: 1px solid #bbb; text-align: left; }}
 th {{ background: #eee; }} img {{ max-width: 100%; }}
 </style></head><body>
-<h1>Digital real tooth surface — run {html.escape(built.run_id)}</h1>
-<p>Part {html.escape(str(part.get("serial", "—")))}, operator
-{html.escape(info.get("operator") or "—")}, tooth {built.tooth}, {html.escape(built.flank)}
-flank; status <b>{html.escape(info["status"])}</b>.
-{len(committed)} lines committed, {result.scan.n_lines} used to build the model,
-{len(built.validation)} validation lines; {len(result.scan.centres)} points.</p>
-<h2>Design and plan</h2>
-{_table(["", ""], design_rows + plan_rows)}
+<h1>Digital real tooth surface — {html.escape(title)}</h1>
+{_header(result, built, source)}
+{_design_and_plan(built, plan)}
 {img("plan_png")}
-<h2>Comparison (the papers' Table 4)</h2>
+<h2>Comparison (the source paper's Table 4)</h2>
 <p>Baseline: area-weighted interpolation on the measured mesh. Errors at the validation
-lines. Δe = | |p| − |p′| | is the papers' measure and depends on the origin; the normal error
-is the distance from each validation point to the model. Last column: the papers' figures
-after 5000 km (area-weighted / theirs).</p>
-{_table(["", "baseline", "toothscan", "papers 5000 km"], comparison_rows(summary))}
-<h2>Deviation topography against nominal</h2>
-<p>Signed normal deviation, µm (material beyond nominal &gt; 0), over face × profile; split
-into the five form terms and the residual (wear, pits, noise).</p>
-{img("deviation_png")}
+lines. Δe = | |p| − |p′| | is the source paper's measure and depends on the origin; the normal
+error is the distance from each validation point to the model. Last column: the source
+paper's figures after 5000 km (area-weighted / theirs).</p>
+{_table(["", "baseline", "toothscan", "source paper 5000 km"], comparison_rows(summary))}
+<h2>Deviation topography against {html.escape(result.deviation.reference)}</h2>
+<p>Signed normal deviation, µm (material beyond the reference &gt; 0), over face × profile;
+split into the five form terms and the residual (wear, pits, noise).</p>
+{img("deviation_map")}
 {_table(["form term", "µm"], form)}
 <h2>Wear segmentation</h2>
 <p>Method {html.escape(result.segmentation.method)}: wear area ratio
 <b>{100 * result.segmentation.area_ratio:.1f} %</b> of the measured flank.{_truth_note(summary)}
 </p>
-{img("segmentation_png")}
+{img("segmentation_map")}
 <h2>Errors at the validation lines</h2>
-{img("errors_png") or "<p>No validation lines in this run.</p>"}
-<h2>Run</h2>
-{_table(["session", "started", "stopped", "exit status", "reason", "instrument", "firmware"],
-        sessions)}
-<h3>Faults ({len(faults)})</h3>
-{_table(["line", "kind", "command", "detail", "action"], faults) if faults else "<p>None.</p>"}
-<h3>Line timings (total {total:.1f} s)</h3>
-{_table(["line", "attempt", "status", "samples", "duration / s"], timing_rows)}
+{img("errors_map") or "<p>No validation lines in this scan.</p>"}
+{_run_sections(built.info) if built is not None else ""}
 <h2>Files</h2><ul>{links}</ul>
 <p><small>Written by toothscan {_when(datetime.datetime.now(datetime.UTC).timestamp())}.
 </small></p>
 </body></html>
 """
+
+
+def _header(result: Result, built: Rebuilt | None, source: str) -> str:
+    """Who, what and how much: part, operator, tooth and flank, status, lines and points."""
+    points = (f"{result.scan.n_lines} lines used to build the model, "
+              f"{len(result.scan.centres)} points, probe radius {result.probe_radius:g} mm")
+    if built is None:
+        return f"<p>Points from {html.escape(source or 'arrays')}: {points}.</p>"
+    info = built.info
+    part = info.get("part") or {}
+    committed = sum(a["status"] == "committed" for a in info["attempts"])
+    return (f"<p>Part {html.escape(str(part.get('serial', '—')))}, operator "
+            f"{html.escape(info.get('operator') or '—')}, tooth {built.tooth}, "
+            f"{html.escape(built.flank)} flank; status <b>{html.escape(info['status'])}</b>. "
+            f"{committed} lines committed, {len(built.validation)} validation lines; "
+            f"{points}.</p>")
+
+
+def _design_and_plan(built: Rebuilt | None, plan: ScanPlan | None) -> str:
+    if built is None:
+        return ""
+    design = built.design
+    rows = [["design", design.name if design else "(not available)"],
+            ["design hash", built.info["design_hash"][:16] or "—"]]
+    if design is not None:
+        b = design.gear.blank
+        rows += [["gear × pinion teeth", f"{b.teeth} × {design.pinion.blank.teeth}"],
+                 ["offset", f"{design.offset:g} mm"], ["gear method", b.method]]
+    if plan is not None:
+        measure = [ln for ln in plan.lines if ln.role == "measure"]
+        rows += [["kind", plan.kind], ["member, flank", f"{plan.member}, {plan.flank}"],
+                 ["measure lines", f"{len(measure)} × {len(measure[0]) if measure else 0}"],
+                 ["validation lines", str(len(plan.lines) - len(measure))],
+                 ["probe radius", f"{plan.probe_radius:g} mm"], ["teeth", str(plan.teeth)]]
+    return f"<h2>Design and plan</h2>\n{_table(['', ''], rows)}"
+
+
+def _run_sections(info: dict[str, Any]) -> str:
+    """Sessions, faults and line timings of a stored run (from its attempts table)."""
+    sessions = [[s["session"], _when(s["started"]), _when(s["stopped"]), s["exit_status"] or
+                 "running", s["reason"] or "", s["instrument"].get("model", ""),
+                 s["instrument"].get("firmware", "")] for s in info["sessions"]]
+    attempts = info["attempts"]
+    total = sum(a["ended"] - a["started"] for a in attempts if a["ended"] is not None)
+    timing_rows = [[a["line_id"], a["attempt"], a["status"], a["samples"],
+                    "—" if a["ended"] is None else f"{a['ended'] - a['started']:.2f}"]
+                   for a in attempts]
+    faults = [[f["line_id"] if f["line_id"] is not None else "—", f["kind"], f["command"],
+               f["detail"], f["action"]] for f in info["faults"]]
+    fault_table = (_table(["line", "kind", "command", "detail", "action"], faults) if faults
+                   else "<p>None.</p>")
+    return f"""<h2>Run</h2>
+{_table(["session", "started", "stopped", "exit status", "reason", "instrument", "firmware"],
+        sessions)}
+<h3>Faults ({len(faults)})</h3>
+{fault_table}
+<h3>Line timings (total {total:.1f} s)</h3>
+{_table(["line", "attempt", "status", "samples", "duration / s"], timing_rows)}"""

@@ -14,7 +14,8 @@ import numpy as np
 from toothscan.acquisition.documents import Subscriber
 from toothscan.acquisition.engine import RunEngine, RunResult
 from toothscan.acquisition.jsonl import JsonlWriter
-from toothscan.acquisition.store import ResumeState, RunStore
+from toothscan.acquisition.resume import ResumeState
+from toothscan.acquisition.store import RunStore
 from toothscan.drivers.instrument import Instrument
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.plan import ScanPlan

@@ -2,7 +2,7 @@
 store writes.
 
 1. A contact-line plan scanned on the in-process simulator without delays (``accel=0``):
-   the bare simulator (``SimInstrument.scan_line`` iterated), against the full ``run_scan``
+   the bare simulator (``SimInstrument.scan_samples`` iterated), against the full ``run_scan``
    path (sim:// adapter, engine, SQLite store with a commit per line, no display), with the
    store's default ``synchronous=NORMAL`` and with ``FULL`` (one fsync per line); and the
    engine and store alone, replaying the adapter's recorded batches (no instrument cost), a
@@ -60,7 +60,7 @@ def bare_scan(plan) -> Clock:
     with Clock() as clock:
         sim.home()
         for line in plan.lines:
-            for _ in sim.scan_line(line.id, line.probe_centres, line.normals):
+            for _ in sim.scan_samples(line.id, line.probe_centres, line.normals):
                 n += 1
     assert n == plan.n_targets
     return clock
@@ -190,7 +190,8 @@ def main() -> None:
     table = [
         "# Acquisition benchmark",
         "",
-        f"Plan: the papers' contact-line plan, 17 lines x 31 points = {n} targets; simulator "
+        f"Plan: the source paper's contact-line plan, 17 lines x 31 points = {n} targets; "
+        "simulator "
         f"`{URL.replace(str(ROOT) + '/', '')}`; fastest of {REPEATS} interleaved runs (wall "
         "and CPU time each). Store alone: 200 lines x 1000 samples, batches of 256, one commit "
         f"per line (WAL), best of 3. Machine: {platform.machine()}, Python "

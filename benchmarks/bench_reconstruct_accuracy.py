@@ -1,4 +1,4 @@
-"""Reconstruction accuracy on the simulator (SPEC 4.7): baseline vs toothscan.
+"""Reconstruction accuracy on the simulator (docs/reconstruction.md §4.7): baseline vs toothscan.
 
 The 6 x 37 hypoid gear (examples/hypoid-6x37.toml), convex flank of tooth 0, simulator
 scenarios mild / severe / pitted (seed 1, noise sigma 0.3 µm per coordinate, ball radius
@@ -10,7 +10,7 @@ feet, and the segmentation's IoU against the simulator's wear labels (triangles 
 vertices' mean true wear depth exceeds 1 µm).
 
 Goals: toothscan beats the baseline in every scenario; severe: max normal error at the
-validation lines <= 2 µm, mean <= 0.7 µm (the papers: Δe 3.57 µm max, 2.42 µm mean).
+validation lines <= 2 µm, mean <= 0.7 µm (the source paper: Δe 3.57 µm max, 2.42 µm mean).
 
 Run: ``.venv/bin/python benchmarks/bench_reconstruct_accuracy.py``; writes
 benchmarks/out/reconstruct_accuracy.md.
@@ -45,8 +45,8 @@ FORM = [("pressure", "pressure_angle"), ("spiral", "spiral_angle"),
         ("lengthwise_crowning", "lengthwise_crowning"), ("twist", "twist")]
 VARIANTS = {
     "toothscan": Options(),
-    "toothscan, papers' segmentation": Options(segmentation="papers"),
-    "toothscan, papers' chord parameters": Options(parametrization="chord"),
+    "toothscan, source paper's segmentation": Options(segmentation="papers"),
+    "toothscan, source paper's chord parameters": Options(parametrization="chord"),
 }
 
 
@@ -54,7 +54,7 @@ def scan_lines(sim: SimInstrument, lines: list) -> Scan:
     """Scan plan lines on the simulator into a Scan (probe centres, nominal normals)."""
     cen, ids, idx, nrm = [], [], [], []
     for ln in lines:
-        samples = list(sim.scan_line(ln.id, ln.probe_centres, ln.normals))
+        samples = list(sim.scan_samples(ln.id, ln.probe_centres, ln.normals))
         j = np.array([s[1] for s in samples])
         cen.append(np.array([s[2] for s in samples]))
         ids.append(np.full(len(j), ln.id))

@@ -2,7 +2,7 @@
 segmentation, NURBS fit, fairing, local interpolation) against the number of points.
 
 Synthetic worn flank patch (reconstruct.synthetic), noise 0.3 µm, nominal flank known.
-Goals: paper scale 17 x 31 < 0.2 s (the papers: 5-8 s); 10^5 points < 5 s; 10^6 points
+Goals: paper scale 17 x 31 < 0.2 s (the source paper: 5-8 s); 10^5 points < 5 s; 10^6 points
 < 60 s and < 4 GB; near-linear growth (time / point roughly constant).
 
 Run: ``.venv/bin/python benchmarks/bench_reconstruct_speed.py [--max-points N]``; writes

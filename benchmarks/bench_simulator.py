@@ -83,7 +83,7 @@ def scan_rows(design: Design) -> list[str]:
 
         def run(inst=inst, lines=lines) -> None:
             for k, (c0, a) in enumerate(lines):
-                for _ in inst.scan_line(k, c0, a):
+                for _ in inst.scan_samples(k, c0, a):
                     pass
 
         seconds = best_of(run)

@@ -81,7 +81,7 @@ def sim_alone(plan: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, float]:
     sim = SimInstrument(load_design(DESIGN), seed=0, timing=Timing(accel=None))
     sim.home()
     t0 = time.perf_counter()
-    n = sum(len(list(sim.scan_line(k, c, a))) for k, (c, a) in enumerate(plan))
+    n = sum(len(list(sim.scan_samples(k, c, a))) for k, (c, a) in enumerate(plan))
     dt = time.perf_counter() - t0
     return {"samples": n, "stream_sps": n / dt, "total_s": dt}
 

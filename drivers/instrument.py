@@ -17,13 +17,15 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Identity:
-    """What the instrument says it is."""
+    """What the instrument says it is; ``probe_radius`` mm. ``design_hash`` names the design
+    of the part the instrument holds where it knows it (the simulator), else ''."""
 
     model: str
     firmware: str
     protocol_version: str
     serial_number: str
     probe_radius: float
+    design_hash: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)

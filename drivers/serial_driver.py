@@ -32,7 +32,7 @@ from toothscan.drivers.instrument import (
     SampleBatch,
     Status,
 )
-from toothscan.drivers.transport import LineTransport, LinkDown
+from toothscan.drivers.transport import LineTransport, Link, LinkDown
 from toothscan.geometry.errors import BadInput
 
 PROTOCOL = "toothscan-serial/1"
@@ -41,7 +41,7 @@ READ_ONLY = {"Identify", "Status", "LineStatus", "Resend", "Sync"}
 
 
 @dataclass(frozen=True)
-class LineInfo:
+class LineReport:
     """Reply of LineStatus / the done reply of ScanLine: sequence range of a line's samples."""
 
     line_id: int
@@ -52,7 +52,8 @@ class LineInfo:
 
 
 class SerialInstrument(Instrument):
-    """An instrument speaking the toothscan serial protocol.
+    """An instrument speaking the toothscan serial protocol over ``link`` (a
+    :class:`~toothscan.drivers.transport.LineTransport` on a port, or any :class:`Link`).
 
     ``timeout``: s to wait for any reply line; ``retries``: re-sends per command;
     ``backoff``: first retry delay, s, doubled each retry; ``motion_timeout``: s for Home and
@@ -62,8 +63,7 @@ class SerialInstrument(Instrument):
     def __init__(
         self,
         url: str,
-        port_url: str,
-        baud: int = 115200,
+        link: Link,
         timeout: float = 2.0,
         retries: int = 3,
         backoff: float = 0.05,
@@ -71,7 +71,7 @@ class SerialInstrument(Instrument):
         line_timeout: float = 600.0,
     ) -> None:
         self.url = url
-        self.link = LineTransport(port_url, baud)
+        self.link = link
         self.timeout = timeout
         self.retries = retries
         self.backoff = backoff
@@ -173,7 +173,7 @@ class SerialInstrument(Instrument):
         acc = _Accumulator(m, line_id, self)
         tag, _ = self._start("ScanLine", (line_id, m))
         deadline = time.monotonic() + self.line_timeout
-        info: LineInfo | None = None
+        info: LineReport | None = None
         while info is None:
             if time.monotonic() > deadline:
                 raise InstrumentTimeout(self.url, "ScanLine", "", f"line {line_id} not done")
@@ -196,7 +196,7 @@ class SerialInstrument(Instrument):
             yield batch
         acc.check_complete(info)
 
-    def _resync(self, line_id: int) -> LineInfo | None:
+    def _resync(self, line_id: int) -> LineReport | None:
         """No frame for a while: ask where the line is; returns its info once it is done."""
         info = self._line_status(line_id)
         self.report(FaultEvent("timeout", "ScanLine", f"no frame for {self.timeout:g} s",
@@ -213,7 +213,7 @@ class SerialInstrument(Instrument):
             raise ProtocolError(self.url, "ScanLine", info.state, f"line {line_id} not running")
         return None
 
-    def _recover(self, acc: _Accumulator, info: LineInfo) -> None:
+    def _recover(self, acc: _Accumulator, info: LineReport) -> None:
         """Re-request missing sequence ranges until the line is whole (bounded)."""
         for _ in range(self.retries + 1):
             ranges = acc.missing(info)
@@ -227,14 +227,14 @@ class SerialInstrument(Instrument):
                     if frame.body.startswith("# S "):
                         acc.add(*sc.parse_samples_body(frame.body))
 
-    def _line_status(self, line_id: int) -> LineInfo:
+    def _line_status(self, line_id: int) -> LineReport:
         frames = self._command("LineStatus", line_id, data_reply=True)
         for f in frames:
             if f.kind == "#":
                 return self._line_info(f.body[1:].strip(), "LineStatus")
         raise ProtocolError(self.url, "LineStatus", "", "no Line data reply")
 
-    def _line_info(self, text: str, command: str) -> LineInfo:
+    def _line_info(self, text: str, command: str) -> LineReport:
         try:
             name, a = sc.parse_call(text)
             sc.expect_args(a, 5, "Line")
@@ -243,7 +243,7 @@ class SerialInstrument(Instrument):
             first = sc.arg_int(a[3], "first seq")
             last = sc.arg_int(a[4], "last seq")
             full = self._unwrap(np.array([first, last]))
-            return LineInfo(sc.arg_int(a[0], "line"), sc.arg_str(a[1], "state"),
+            return LineReport(sc.arg_int(a[0], "line"), sc.arg_str(a[1], "state"),
                             sc.arg_int(a[2], "n"), int(full[0]), int(full[1]))
         except BadInput as exc:
             raise ProtocolError(self.url, command, text, str(exc)) from None
@@ -440,7 +440,7 @@ class _Accumulator:
         xyz = np.array([self.by_seq[s][1] for s in seq.tolist()], dtype=float).reshape(-1, 3)
         return SampleBatch(self.line_id, seq, idx, xyz)
 
-    def missing(self, info: LineInfo) -> list[tuple[int, int]]:
+    def missing(self, info: LineReport) -> list[tuple[int, int]]:
         """Contiguous (lo, hi) seq ranges of the line not yet received."""
         ranges: list[tuple[int, int]] = []
         for s in range(info.first_seq, info.last_seq + 1):
@@ -452,7 +452,7 @@ class _Accumulator:
                 ranges.append((s, s))
         return ranges
 
-    def check_complete(self, info: LineInfo) -> None:
+    def check_complete(self, info: LineReport) -> None:
         if info.n_samples != self.m or self.next_index != self.m or self.missing(info):
             raise ProtocolError(
                 self.owner.url, "ScanLine", f"{len(self.by_seq)} of {self.m} samples",
@@ -476,7 +476,7 @@ def factory_serial(url: str, **opts: object) -> SerialInstrument:
           "retries": int(u.number("retries", 3, 0, 20))}
     kw.update(opts)  # type: ignore[arg-type]
     try:
-        return SerialInstrument(url, port, baud=baud, **kw)  # type: ignore[arg-type]
+        return SerialInstrument(url, LineTransport(port, baud), **kw)  # type: ignore[arg-type]
     except TypeError as exc:
         raise BadInput(f"instrument {url!r}: {exc}") from None
 

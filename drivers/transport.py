@@ -12,6 +12,7 @@ import select
 import socket
 import threading
 import time
+from typing import Protocol
 
 import serial
 
@@ -24,6 +25,24 @@ class LinkDown(Exception):
     """The link failed (peer closed, device gone); reopen it."""
 
 
+class Link(Protocol):
+    """What a line-protocol driver needs of its transport (a port, or a scripted peer)."""
+
+    @property
+    def is_open(self) -> bool: ...
+
+    def open(self) -> None:
+        """Open (or reopen) the link; LinkDown if it cannot be opened."""
+
+    def close(self) -> None: ...
+
+    def write(self, data: bytes) -> None:
+        """Write whole frames; LinkDown if the link failed."""
+
+    def readline(self, timeout: float) -> bytes | None:
+        """The next line (LF included), or None after ``timeout`` s without one."""
+
+
 class LineTransport:
     """A byte link to the instrument that reads and writes lines."""
 
@@ -33,7 +52,6 @@ class LineTransport:
         self._ser: serial.SerialBase | _SocketPort | None = None
         self._buf = bytearray()
         self._write_lock = threading.Lock()
-        self.overlong = 0  # lines discarded for exceeding MAX_LINE
 
     @property
     def is_open(self) -> bool:
@@ -82,10 +100,8 @@ class LineTransport:
                 del self._buf[: nl + 1]
                 if len(line) <= MAX_LINE:
                     return line
-                self.overlong += 1
                 continue
             if len(self._buf) > MAX_LINE:  # no terminator in sight: drop the garbage
-                self.overlong += 1
                 self._buf.clear()
             if time.monotonic() >= deadline:
                 return None

@@ -9,11 +9,13 @@ Built-in schemes (docs/serial-protocol.md, docs/modbus-map.md):
 - ``modbus+rtu://socket://127.0.0.1:5021?unit=1`` — Modbus RTU frames carried over TCP.
 
 Common query options: ``timeout`` (s, per call), ``retries``. Other schemes (``sim://``) are
-added by whoever assembles the tool with :func:`register_scheme`.
+added by whoever assembles the tool with :func:`register_scheme`. The built-in drivers are
+imported when a URL of theirs is opened, not before (pymodbus and pyserial load slowly).
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl
@@ -23,6 +25,13 @@ from toothscan.geometry.errors import BadInput
 
 Factory = Callable[..., Instrument]
 _REGISTRY: dict[str, Factory] = {}
+_BUILT_IN = {  # scheme -> (module, factory function), imported on first use
+    "serial": ("toothscan.drivers.serial_driver", "factory_serial"),
+    "socket": ("toothscan.drivers.serial_driver", "factory_serial"),
+    "rfc2217": ("toothscan.drivers.serial_driver", "factory_serial"),
+    "modbus+tcp": ("toothscan.drivers.modbus_driver", "factory_modbus"),
+    "modbus+rtu": ("toothscan.drivers.modbus_driver", "factory_modbus"),
+}
 
 
 @dataclass(frozen=True)
@@ -79,14 +88,17 @@ def register_scheme(scheme: str, factory: Factory) -> None:
 
 
 def schemes() -> list[str]:
-    """Registered URL schemes, sorted."""
-    return sorted(_REGISTRY)
+    """Known URL schemes (built-in and registered), sorted."""
+    return sorted(set(_REGISTRY) | set(_BUILT_IN))
 
 
 def open_instrument(url: str, **opts: object) -> Instrument:
     """Create (not yet connected) the instrument driver for ``url``."""
     parsed = parse_url(url)
     factory = _REGISTRY.get(parsed.scheme)
+    if factory is None and parsed.scheme in _BUILT_IN:
+        module, name = _BUILT_IN[parsed.scheme]
+        factory = getattr(importlib.import_module(module), name)
     if factory is None:
         raise BadInput(
             f"instrument URL {url!r}: unknown scheme {parsed.scheme!r} "

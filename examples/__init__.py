@@ -1,6 +1,6 @@
 """Example designs shipped with toothscan as package data (``toothscan.examples``).
 
-The source papers' 6 x 37 hypoid set (``hypoid-6x37.toml``) and a 38 x 51 spiral bevel set
+The source paper's 6 x 37 hypoid set (``hypoid-6x37.toml``) and a 38 x 51 spiral bevel set
 (``spiral-bevel-38x51.toml``), each with the blank data it was derived from
 (``*.blank.toml``). Read them with :func:`example` or :func:`designs`, never by a path into
 the source tree: installed from a wheel they live in site-packages.

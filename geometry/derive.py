@@ -1,4 +1,4 @@
-"""First-order basic machine settings from blank data (SPEC 1.3).
+"""First-order basic machine settings from blank data (docs/geometry.md §1.3).
 
 With the mean cone distance A_m, mean cutter radius r_c and mean spiral angle beta:
 S_r^2 = A_m^2 + r_c^2 - 2 A_m r_c sin(beta), q = atan2(r_c cos beta, A_m - r_c sin beta);

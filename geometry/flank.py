@@ -9,6 +9,8 @@ tooth 0; normals are unit vectors out of the material.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
@@ -17,6 +19,19 @@ from toothscan.geometry.blank import AxialMap, axial_coordinates
 from toothscan.geometry.design import Design
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.machine import Machine, rot_z
+
+
+class Projection(NamedTuple):
+    """Closest nominal flank points of N points: foot points and unit normals (N, 3), mm, in
+    the points' own tooth position; normalized face and profile coordinates (N,); and the
+    signed normal distance (N,), mm, > 0 outside the material."""
+
+    foot: np.ndarray
+    normal: np.ndarray
+    face: np.ndarray
+    profile: np.ndarray
+    distance: np.ndarray
+
 
 _TABLE = np.linspace(-1.3, 1.3, 27)
 _CHUNK = 1 << 16
@@ -265,13 +280,9 @@ class NominalFlank:
         delta = np.arctan2(points[:, 1], points[:, 0]) - np.arctan2(ref[:, 1], ref[:, 0])
         return np.round(delta / self.pitch).astype(int) % self.teeth
 
-    def project(self, points: np.ndarray, iterations: int = 8
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Closest nominal flank point of each point (on the nearest tooth).
-
-        Returns foot points and normals (N, 3) in the points' own tooth position, face and
-        profile (N,), and the signed normal distance (N,), mm, > 0 outside the material.
-        """
+    def project(self, points: np.ndarray, iterations: int = 8) -> Projection:
+        """Closest nominal flank point of each of the points (N, 3), mm, on its nearest tooth,
+        by Gauss-Newton over (face, profile) from the axial-plane position."""
         points = np.asarray(points, float).reshape(-1, 3)
         k = self.tooth_of(points)
         turn = rot_z(-k * self.pitch)
@@ -297,7 +308,7 @@ class NominalFlank:
         back = np.transpose(turn, (0, 2, 1))
         foot = np.einsum("nij,nj->ni", back, foot)
         normal = np.einsum("nij,nj->ni", back, normal)
-        return foot, normal, f, p, dist
+        return Projection(foot, normal, f, p, dist)
 
 
 def nominal_flank(design: Design, member: str = "gear", side: str = "convex") -> NominalFlank:

@@ -1,4 +1,4 @@
-"""Scan plans from the nominal flank: contact-line plans (the papers' way) and grid plans.
+"""Scan plans from the nominal flank: contact-line plans (the source paper's way) and grid plans.
 
 Contact lines are level sets of the contact angle psi over (face, profile), spaced 1/16 of
 the angular pitch; the measure lines are picked evenly from them (or, when more lines are
@@ -246,7 +246,7 @@ def contact_line_plan(design: Design, flank: str = "convex", lines: int = 17, po
                       probe_radius: float = 1.0, teeth: Sequence[int] = (0,),
                       face_margin: float = 0.1, profile_margin: float = 0.1,
                       member: str = "gear", validation: int = 0) -> ScanPlan:
-    """The papers' plan: measure lines along contact lines, points root to tip.
+    """The source paper's plan: measure lines along contact lines, points root to tip.
 
     ``validation`` extra contact lines (role 'validation') lie midway between measure lines:
     measured, never used to build the model, used for the error table.

@@ -11,6 +11,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from toothscan.geometry.flank import Projection
 from toothscan.reconstruct.nurbs import NurbsSurface, averaged_knots, fit_scattered
 
 FORM_TERMS = ("offset", "pressure_angle", "spiral_angle", "profile_crowning",
@@ -20,7 +21,7 @@ FORM_TERMS = ("offset", "pressure_angle", "spiral_angle", "profile_crowning",
 class Flank(Protocol):
     """The nominal flank seam (geometry.flank.NominalFlank, docs/interfaces.md)."""
 
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, ...]: ...
+    def project(self, points: np.ndarray) -> Projection: ...
 
     def evaluate(self, face: Any, profile: Any) -> tuple[np.ndarray, ...]: ...
 
@@ -59,10 +60,10 @@ def flank_coordinates(points: np.ndarray, face: np.ndarray, profile: np.ndarray
 def against_nominal(points: np.ndarray, flank: Flank) -> DeviationSurface:
     """Signed normal distance of each point from the nominal flank (> 0 outside material);
     plane coordinates are the flank coordinates scaled to mm."""
-    _, normal, face, profile, dist = flank.project(points)
-    face, profile = np.asarray(face, float), np.asarray(profile, float)
-    return DeviationSurface(np.asarray(dist, float), np.asarray(normal, float), face, profile,
-                            flank_coordinates(points, face, profile), "nominal")
+    proj = flank.project(points)
+    face, profile = np.asarray(proj.face, float), np.asarray(proj.profile, float)
+    return DeviationSurface(np.asarray(proj.distance, float), np.asarray(proj.normal, float),
+                            face, profile, flank_coordinates(points, face, profile), "nominal")
 
 
 def robust_fit(points: np.ndarray, uv: np.ndarray, n_ctrl: int = 6,

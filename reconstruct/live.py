@@ -1,17 +1,17 @@
-"""Live reconstruction: a consumer of the acquisition document stream (docs/interfaces.md).
+"""Live reconstruction: the model of a scan updated line by line as its samples arrive.
 
-After every ``line_end`` it updates the mesh and (from four lines on) the segmentation of the
-lines measured so far; at ``stop`` it builds the final model with :func:`reconstruct`.
-Offline reprocessing replays the stored documents through the same consumer
-(:func:`reconstruct_documents`), so live and offline give the same model. Only the samples of
-the latest attempt of each line are used. mm inside.
+:class:`LiveModel` takes a run's lines as arrays: after every finished line it updates the
+mesh and (from four lines on) the segmentation of the lines measured so far; at the end it
+builds the final model with :func:`~toothscan.reconstruct.pipeline.reconstruct`. The
+application shell feeds it from the acquisition document stream (live during a scan, and by
+replaying a stored run offline), so live and offline give the same model. Only the samples
+of the latest attempt of each line are used. mm inside.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -30,6 +30,17 @@ from toothscan.reconstruct.scan import MIN_LINES, Scan
 from toothscan.reconstruct.segment import Segmentation, noise_sigma
 
 
+@dataclass(frozen=True)
+class PlannedLine:
+    """A line of the plan: id, tooth and flank side (None where unknown), and the nominal unit
+    normals of its targets (m, 3) or None."""
+
+    line_id: int
+    tooth: int | None = None
+    flank: str | None = None
+    normals: np.ndarray | None = None
+
+
 @dataclass
 class _Line:
     attempt: int
@@ -38,8 +49,8 @@ class _Line:
     done: bool = False
 
 
-class LiveReconstruction:
-    """Feed it ``(name, doc)`` pairs; read ``mesh``, ``segmentation`` and ``result``.
+class LiveModel:
+    """Feed it a run's lines; read ``mesh``, ``segmentation`` and ``result``.
 
     ``flank`` is the nominal flank (optional); ``validation`` line ids are kept out of the
     model and used for the error table; ``on_update(self)`` is called after each update.
@@ -49,11 +60,11 @@ class LiveReconstruction:
 
     def __init__(self, flank: Flank | None = None, opts: Options | None = None,
                  validation: Iterable[int] = (),
-                 on_update: Callable[[LiveReconstruction], None] | None = None,
+                 on_update: Callable[[LiveModel], None] | None = None,
                  tooth: int | None = None, side: str | None = None) -> None:
         self.flank = flank
         self.tooth, self.side = tooth, side
-        self.group: dict[int, tuple[Any, Any]] = {}
+        self.group: dict[int, tuple[int | None, str | None]] = {}
         self.opts = opts or Options()
         self.validation = set(validation)
         self.on_update = on_update
@@ -66,24 +77,17 @@ class LiveReconstruction:
         self.result: Result | None = None
         self.exit_status: str | None = None
 
-    def __call__(self, name: str, doc: dict[str, Any]) -> None:
-        handler = getattr(self, f"_on_{name}", None)
-        if handler is not None:
-            handler(doc)
+    def begin(self, probe_radius: float, lines: Iterable[PlannedLine] = ()) -> None:
+        """A run starts: the ball radius (mm) and the plan's lines in plan order."""
+        self.probe_radius = float(probe_radius)
+        for line in lines:
+            self.group[line.line_id] = (line.tooth, line.flank)
+            self.order.append(line.line_id)
+            if line.normals is not None:
+                self.normals[line.line_id] = np.asarray(line.normals, float)
 
-    def _on_start(self, doc: dict[str, Any]) -> None:
-        self.probe_radius = float(doc["probe_radius"])
-        plan = doc.get("plan") or {}
-        for line in plan.get("lines", []):
-            lid = int(line["id"])
-            self.group[lid] = (line.get("tooth"), line.get("flank"))
-            self.order.append(lid)
-            normals = [t["normal"] for t in line.get("targets", [])] or line.get("normals")
-            if normals:
-                self.normals[lid] = np.asarray(normals, float)
-
-    def _on_line_start(self, doc: dict[str, Any]) -> None:
-        lid = int(doc["line_id"])
+    def start_line(self, lid: int, attempt: int) -> None:
+        """An attempt of line ``lid`` starts (it replaces earlier attempts)."""
         tooth, side = self.group.get(lid, (None, None))
         if self.tooth is None:
             self.tooth = tooth
@@ -91,26 +95,29 @@ class LiveReconstruction:
             self.side = side
         if (tooth, side) != (self.tooth, self.side):
             return
-        self.lines[lid] = _Line(int(doc.get("attempt", 1)))
+        self.lines[lid] = _Line(attempt)
         if lid not in self.order:
             self.order.append(lid)
 
-    def _on_samples(self, doc: dict[str, Any]) -> None:
-        line = self.lines.get(int(doc["line_id"]))
-        if line is None or int(doc.get("attempt", line.attempt)) != line.attempt:
+    def add_samples(self, lid: int, attempt: int, index: np.ndarray, xyz: np.ndarray) -> None:
+        """Samples of an attempt: target indices (k,) and probe centres (k, 3) mm."""
+        line = self.lines.get(lid)
+        if line is None or attempt != line.attempt:
             return
-        line.index.append(np.asarray(doc["index"], dtype=np.int64).reshape(-1))
-        line.xyz.append(np.asarray(doc["xyz"], dtype=float).reshape(-1, 3))
+        line.index.append(np.asarray(index, dtype=np.int64).reshape(-1))
+        line.xyz.append(np.asarray(xyz, dtype=float).reshape(-1, 3))
 
-    def _on_line_end(self, doc: dict[str, Any]) -> None:
-        line = self.lines.get(int(doc["line_id"]))
-        if line is None or int(doc.get("attempt", line.attempt)) != line.attempt:
+    def end_line(self, lid: int, attempt: int) -> None:
+        """The attempt is complete: update the mesh and segmentation."""
+        line = self.lines.get(lid)
+        if line is None or attempt != line.attempt:
             return
         line.done = True
         self._update()
 
-    def _on_stop(self, doc: dict[str, Any]) -> None:
-        self.exit_status = doc.get("exit_status")
+    def finish(self, exit_status: str | None) -> None:
+        """The run ended: build the final model (``result``) from the finished lines."""
+        self.exit_status = exit_status
         build = self.scan(validation=False)
         if build is None:
             return
@@ -153,7 +160,7 @@ class LiveReconstruction:
             return
         normals = build.normals
         if normals is None and self.flank is not None:
-            normals = np.asarray(self.flank.project(build.centres)[1], float)
+            normals = np.asarray(self.flank.project(build.centres).normal, float)
         self.mesh = compensate(build, self._radius(), normals, self.flank, self.opts.flip)
         if self.flank is not None:
             dev = against_nominal(self.mesh.points, self.flank)
@@ -165,15 +172,3 @@ class LiveReconstruction:
         if self.on_update:
             self.on_update(self)
 
-
-def reconstruct_documents(docs: Iterable[tuple[str, dict[str, Any]]],
-                          flank: Flank | None = None, opts: Options | None = None,
-                          validation: Iterable[int] = ()) -> Result:
-    """Offline path: replay a stored run's documents through the live consumer."""
-    live = LiveReconstruction(flank, opts, validation)
-    for name, doc in docs:
-        live(name, doc)
-    if live.result is None:
-        raise BadInput("document stream: no 'stop' document or fewer than "
-                       f"{MIN_LINES} finished lines")
-    return live.result

@@ -173,7 +173,7 @@ def inertia_normals(
     orient: np.ndarray | None = None,
     exact: bool = False,
 ) -> np.ndarray:
-    """Vertex normals by the moment of inertia (SPEC 4.3), unit (N, 3).
+    """Vertex normals by the moment of inertia (docs/reconstruction.md §4.3), unit (N, 3).
 
     M = sum_i S_i (C_i - p)(C_i - p)^T over the triangles incident to p; the normal is the
     eigenvector of the smallest eigenvalue. ``exact`` uses each triangle's exact second

@@ -1,4 +1,7 @@
-"""Bicubic NURBS surface: evaluation, fitting, capped Farin fairing, revised local interpolation.
+"""Bicubic NURBS surface: evaluation, fitting, knot insertion (docs/reconstruction.md §4.5).
+
+Fairing is in :mod:`~toothscan.reconstruct.fairing`, the revised local interpolation in
+:mod:`~toothscan.reconstruct.local_interpolation`.
 
 u runs along the profile (root to tip), v along the face (toe to heel), both in [0, 1]. The
 surface is evaluated as a tensor-product B-spline in homogeneous coordinates
@@ -10,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -18,6 +21,20 @@ from scipy.interpolate import BSpline, NdBSpline
 from scipy.sparse.linalg import splu
 
 DEGREE = 3
+
+
+class Closest(NamedTuple):
+    """Foot points on a surface (:meth:`NurbsSurface.closest`) of N query points.
+
+    ``uv`` (N, 2) parameters in [0, 1]; ``foot`` (N, 3) mm the surface points there;
+    ``normal`` (N, 3) the unit surface normals S_u x S_v there; ``distance`` (N,) mm the
+    signed distance (query - foot) . normal.
+    """
+
+    uv: np.ndarray
+    foot: np.ndarray
+    normal: np.ndarray
+    distance: np.ndarray
 
 
 @dataclass
@@ -72,12 +89,12 @@ class NurbsSurface:
         n = np.cross(su, sv)
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
-    def closest(self, query: np.ndarray, uv0: np.ndarray, iterations: int = 12):
-        """Foot points of ``query`` (N, 3) by Gauss-Newton iteration from uv0 (N, 2).
+    def closest(self, query: np.ndarray, uv0: np.ndarray, iterations: int = 12) -> Closest:
+        """Foot points of ``query`` (N, 3) mm by Gauss-Newton iteration from uv0 (N, 2).
 
         Measured points lie within µm of the surface, where Gauss-Newton converges like
-        Newton at half the evaluations. Returns uv (N, 2), foot (N, 3), unit normal (N, 3)
-        and the signed distance along it.
+        Newton at half the evaluations. Returns a :class:`Closest`: uv (N, 2), foot (N, 3)
+        mm, unit normal (N, 3) and the signed distance (N,) mm along it.
         """
         uv = np.clip(np.array(uv0, dtype=float), 0.0, 1.0)
         for _ in range(iterations):
@@ -97,7 +114,7 @@ class NurbsSurface:
         foot, su, sv = self.derivatives(uv)
         n = np.cross(su, sv)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
-        return uv, foot, n, np.einsum("ij,ij->i", query - foot, n)
+        return Closest(uv, foot, n, np.einsum("ij,ij->i", query - foot, n))
 
     def to_dict(self) -> dict[str, Any]:
         """The documented model.json content (full clamped knots, nu x nv x 3, mm)."""
@@ -126,9 +143,6 @@ class NurbsSurface:
         return NurbsSurface(self.knots_u, self.knots_v, control, w, self.degree, dict(self.info))
 
 
-# Ridge of the vertex-move solve, relative to the mean diagonal: holds control points that no
-# data point supports (between scan lines) where they are, at ~1 % damping of supported ones.
-LOCAL_RIDGE = 1e-2
 
 def greville(knots: np.ndarray, degree: int = DEGREE) -> np.ndarray:
     """Greville abscissae of the control points."""
@@ -252,79 +266,13 @@ def fit_scattered(
     nu, nv = len(knots_u) - DEGREE - 1, len(knots_v) - DEGREE - 1
     b = design_matrix(uv, knots_u, knots_v)
     wts = np.ones(len(q)) if point_weights is None else point_weights
-    bw = _scale_rows(b, wts)
+    bw = scale_rows(b, wts)
     a = (b.T @ bw).tocsc()
     pen = _net_penalty(nu, nv)
     scale = a.diagonal().mean()
     a = (a + ridge * scale * pen + 1e-12 * scale * sp.identity(nu * nv)).tocsc()
     ctrl = spd_solve(a, np.asarray(bw.T @ q))
     return NurbsSurface(knots_u, knots_v, ctrl.reshape(nu, nv, 3), np.ones((nu, nv)))
-
-
-def farin_fair_curve(ctrl: np.ndarray, knots: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """Faired positions of cubic control points ``index`` (2 <= u <= n-3) by knot removal and
-    reinsertion (Farin; SPEC 4.6). ``ctrl`` is (n, ...) with the curve axis first."""
-    t = knots
-    u = np.asarray(index)
-    i = u + 2
-    shape = (-1,) + (1,) * (ctrl.ndim - 1)
-
-    def k(off: int) -> np.ndarray:
-        return t[i + off].reshape(shape)
-
-    left = ((k(1) - k(-3)) * ctrl[u - 1] - (k(1) - k(0)) * ctrl[u - 2]) / (k(0) - k(-3))
-    right = ((k(3) - k(-1)) * ctrl[u + 1] - (k(0) - k(-1)) * ctrl[u + 2]) / (k(3) - k(0))
-    return ((k(2) - k(0)) * left + (k(0) - k(-2)) * right) / (k(2) - k(-2))
-
-
-def curvature_flags(kappa: np.ndarray) -> np.ndarray:
-    """Noisy points along axis 0: curvature differences change sign on both sides (eq. 29)."""
-    dk = np.diff(kappa, axis=0)  # dk[i-1] = kappa_i - kappa_(i-1)
-    flags = np.zeros(kappa.shape, dtype=bool)
-    flags[2:-1] = (dk[:-2] * dk[1:-1] < 0) & (dk[1:-1] * dk[2:] < 0)
-    return flags
-
-
-def fair_surface(surf: NurbsSurface, cap: float) -> tuple[NurbsSurface, dict[str, Any]]:
-    """Capped Farin fairing along u and along v (averaged); vertices move at most ``cap`` mm.
-
-    Curvature kappa = |P' x P''| / |P'|^3 of the iso-curves is taken at the Greville
-    abscissae of the control points.
-    """
-    nu, nv = surf.shape
-    gu, gv = greville(surf.knots_u), greville(surf.knots_v)
-    uu, vv = np.meshgrid(gu, gv, indexing="ij")
-    uv = np.stack([uu.ravel(), vv.ravel()], axis=1)
-    _, su, sv, suu, _, svv = surf.derivatives(uv, second=True)
-
-    def kappa(d1: np.ndarray, d2: np.ndarray) -> np.ndarray:
-        return (np.linalg.norm(np.cross(d1, d2), axis=1)
-                / np.linalg.norm(d1, axis=1) ** 3).reshape(nu, nv)
-
-    ctrl = surf.control
-    moves = []
-    flagged = np.zeros((nu, nv), dtype=bool)
-    for axis, kap, t, n in ((0, kappa(su, suu), surf.knots_u, nu),
-                            (1, kappa(sv, svv), surf.knots_v, nv)):
-        move = np.zeros_like(ctrl)
-        if n >= 5:
-            flags = curvature_flags(np.moveaxis(kap, axis, 0))
-            flags[n - 2:] = False
-            c = np.moveaxis(ctrl, axis, 0)
-            idx = np.arange(2, n - 2)
-            new = farin_fair_curve(c, t, idx)
-            d = np.zeros_like(c)
-            d[idx] = new - c[idx]
-            d[~flags] = 0.0
-            move = np.moveaxis(d, 0, axis)
-            flagged |= np.moveaxis(flags, 0, axis)
-        moves.append(move)
-    move = 0.5 * (moves[0] + moves[1])
-    norm = np.linalg.norm(move, axis=-1, keepdims=True)
-    move *= np.minimum(1.0, cap / np.maximum(norm, 1e-300))
-    info = {"faired_vertices": int(flagged.sum()),
-            "max_move_um": float(np.linalg.norm(move, axis=-1).max() * 1e3)}
-    return surf.with_net(ctrl + move), info
 
 
 def insert_knots(surf: NurbsSurface, us: np.ndarray, vs: np.ndarray) -> NurbsSurface:
@@ -345,14 +293,11 @@ def insert_knots(surf: NurbsSurface, us: np.ndarray, vs: np.ndarray) -> NurbsSur
     return NurbsSurface(tu, tv, hom[..., :3] / w[..., None], w, surf.degree, dict(surf.info))
 
 
-def _split_spans(knots: np.ndarray, x: np.ndarray, min_width: float) -> np.ndarray:
-    """Midpoints of the knot spans holding any of x (spans wider than ``min_width``, so
-    both halves are at least half of it)."""
-    span = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
-    span = np.unique(span)
-    lo, hi = knots[span], knots[span + 1]
-    keep = hi - lo > min_width
-    return 0.5 * (lo[keep] + hi[keep])
+def scale_rows(m: sp.csr_matrix, w: np.ndarray) -> sp.csr_matrix:
+    """diag(w) @ m without a sparse product."""
+    m = m.tocsr()
+    return sp.csr_matrix((m.data * np.repeat(w, np.diff(m.indptr)), m.indices, m.indptr),
+                         shape=m.shape)
 
 
 def rational_basis(surf: NurbsSurface, uv: np.ndarray) -> sp.csr_matrix:
@@ -362,145 +307,3 @@ def rational_basis(surf: NurbsSurface, uv: np.ndarray) -> sp.csr_matrix:
     den = np.add.reduceat(data, b.indptr[:-1]) if len(data) else np.zeros(0)
     data /= np.repeat(den, np.diff(b.indptr))
     return sp.csr_matrix((data, b.indices, b.indptr), shape=b.shape)
-
-
-def _scale_rows(m: sp.csr_matrix, w: np.ndarray) -> sp.csr_matrix:
-    """diag(w) @ m without a sparse product."""
-    m = m.tocsr()
-    return sp.csr_matrix((m.data * np.repeat(w, np.diff(m.indptr)), m.indices, m.indptr),
-                         shape=m.shape)
-
-
-def _added_knots(old: np.ndarray, new: np.ndarray) -> np.ndarray:
-    """Knots of ``new`` that are not in ``old`` (multiset difference)."""
-    vals, counts = np.unique(new, return_counts=True)
-    before = np.array([np.count_nonzero(old == x) for x in vals])
-    return np.repeat(vals, counts - before)
-
-
-def local_interpolation(
-    surf: NurbsSurface,
-    uv: np.ndarray,
-    targets: np.ndarray,
-    normals: np.ndarray,
-    tol: float,
-    check: np.ndarray,
-    point_weights: np.ndarray | None = None,
-    max_iter: int = 4,
-    max_dw: float = 0.1,
-    min_span: float | tuple[float, float] = 1e-3,
-    max_ctrl: int = 400,
-    min_gain: float = 0.05,
-) -> tuple[NurbsSurface, dict[str, Any]]:
-    """Revised local interpolation (SPEC 4.5): move control vertices (weights fixed), then
-    weights along the normal (vertices fixed), until every ``check`` point is within ``tol``
-    of the surface (distance along ``normals``); where points stay out of tolerance the knot
-    spans holding them are split (exact knot insertion), which densifies the control net
-    there for the next pass (up to ``max_ctrl`` control points per direction).
-
-    ``uv`` (K, 2), ``targets`` (K, 3) mm: wear-region points (and densified ones), plus the
-    other points with their current model point as target (they keep the change local).
-    Each step solves the sparse, banded least-squares system with a tiny ridge; the
-    construction error is the distance to the surface along ``normals`` at the foot point
-    (re-projected after each step, since a weight change also reparametrizes the surface).
-    A pass that can insert no knot (the net is full) repeats the previous pass's system;
-    it is skipped when the previous pass lowered the largest check-point error by less than
-    ``min_gain`` x ``tol`` (on large scans such passes gain nm and cost seconds).
-    ``min_span`` (u, v) is the narrowest span a split may leave: no narrower than the data
-    spacing in that direction, or control points between scan lines lose their support
-    and swing. Reports the largest |dV| (µm) and |dw| against the start surface.
-    """
-    min_u, min_v = (min_span, min_span) if np.isscalar(min_span) else min_span
-    start = surf
-    wts = np.ones(len(uv)) if point_weights is None else point_weights
-    uv = np.array(uv, dtype=float)
-
-    def normal_error(s: NurbsSurface, rows: np.ndarray | None = None) -> np.ndarray:
-        """Errors along the normals after re-projecting the check points; with ``rows`` (a
-        mask of the points whose basis touches the changed control points) only those are
-        recomputed, the others keep ``en`` (the surface did not move there)."""
-        if rows is None:
-            sel = np.ones(len(uv), dtype=bool)
-            out = np.empty(len(uv))
-        else:
-            sel = rows
-            out = en.copy()
-        chk = sel & check
-        near = np.zeros(len(uv), dtype=bool)
-        near[sel] = ~chk[sel]
-        uv[chk], foot, _, _ = s.closest(targets[chk], uv[chk], iterations=2)
-        out[chk] = np.einsum("ij,ij->i", targets[chk] - foot, normals[chk])
-        out[near] = np.einsum("ij,ij->i", targets[near] - s.points(uv[near]), normals[near])
-        return out
-
-    en = normal_error(surf)
-
-    def worst(e: np.ndarray) -> float:
-        return float(np.abs(e[check]).max()) if check.any() else 0.0
-
-    gain, last = np.inf, worst(en)
-    it = 0
-    for it in range(1, max_iter + 1):
-        bad = check & (np.abs(en) > tol)
-        if not bad.any():
-            it -= 1
-            break
-        if it > 1:
-            us = _split_spans(surf.knots_u, uv[bad, 0], 2.0 * min_u)
-            vs = _split_spans(surf.knots_v, uv[bad, 1], 2.0 * min_v)
-            nu, nv = surf.shape
-            us = us if nu + len(us) <= max_ctrl else us[:0]
-            vs = vs if nv + len(vs) <= max_ctrl else vs[:0]
-            if not len(us) and not len(vs) and gain < min_gain * tol:
-                it -= 1
-                break
-            surf = insert_knots(surf, us, vs)
-        nu, nv = surf.shape
-        r = rational_basis(surf, uv)
-        cols = np.unique(r[bad].indices)
-        rc = r[:, cols]
-        rows = np.diff(rc.indptr) > 0  # the points this pass can move
-        a = (rc.T @ _scale_rows(rc, wts)).tocsc()
-        mu = LOCAL_RIDGE * a.diagonal().mean()
-        dv = spd_solve(a + mu * sp.identity(len(cols)),
-                       np.asarray(rc.T @ ((wts * en)[:, None] * normals)))
-        ctrl = surf.control.reshape(-1, 3).copy()
-        ctrl[cols] += dv
-        surf = surf.with_net(ctrl.reshape(nu, nv, 3))
-        en = normal_error(surf, rows)
-        # weights along the normal of the residual, vertices fixed; kept only if it helps
-        # d P_i / d w_j = R_ij / w_j (V_j - P_i) along n_i, on the basis of this pass
-        # (weights unchanged by dV); per stored entry of rc (CSR), component by component
-        pn = np.zeros(len(uv))
-        pn[rows] = np.einsum("ij,ij->i", surf.points(uv[rows]), normals[rows])
-        cnt = np.diff(rc.indptr)
-        vc = surf.control.reshape(-1, 3)[cols]
-        col = rc.indices
-        vn = -np.repeat(pn, cnt)
-        for k in range(3):
-            vn += vc[col, k] * np.repeat(normals[:, k], cnt)
-        jac = sp.csr_matrix((rc.data / surf.weights.ravel()[cols][col] * vn, col, rc.indptr),
-                            shape=rc.shape)
-        a = (jac.T @ _scale_rows(jac, wts)).tocsc()
-        mu = 1e-6 * max(a.diagonal().mean(), 1e-300)
-        dw = spd_solve(a + mu * sp.identity(len(cols)), jac.T @ (wts * en))
-        weights = surf.weights.ravel().copy()
-        weights[cols] = np.clip(weights[cols] + np.clip(dw, -max_dw, max_dw), 0.2, 5.0)
-        trial = surf.with_net(surf.control, weights.reshape(nu, nv))
-        en_trial = normal_error(trial, rows)
-        if np.sum(wts * en_trial**2) < np.sum(wts * en**2):
-            surf, en = trial, en_trial
-        err = worst(en)
-        gain, last = last - err, err
-    ref = insert_knots(start, _added_knots(start.knots_u, surf.knots_u),
-                       _added_knots(start.knots_v, surf.knots_v))
-    err = np.abs(en)
-    info = {
-        "iterations": it,
-        "control_net": list(surf.shape),
-        "max_dV_um": float(np.linalg.norm(surf.control - ref.control, axis=-1).max() * 1e3),
-        "max_dw": float(np.abs(surf.weights - ref.weights).max()),
-        "max_error_um": float(err[check].max() * 1e3) if check.any() else 0.0,
-        "within_tolerance": bool(np.all(err[check] <= tol)),
-    }
-    return surf, info

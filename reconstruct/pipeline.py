@@ -1,4 +1,5 @@
-"""The reconstruction pipeline of SPEC 4: probe centres in, digital real tooth surface out.
+"""The reconstruction pipeline of docs/reconstruction.md §4: probe centres in, digital real
+tooth surface out.
 
 Steps: probe compensation (4.1), triangulation (4.2), inertia normals (4.3), deviation
 surface and segmentation (4.4, 4.8), bicubic NURBS with capped Farin fairing and the revised
@@ -27,6 +28,8 @@ from toothscan.reconstruct.deviations import (
     robust_fit,
     split_form,
 )
+from toothscan.reconstruct.fairing import fair_surface
+from toothscan.reconstruct.local_interpolation import local_interpolation
 from toothscan.reconstruct.mesh import (
     beyond_boundary,
     closest_points_on_mesh,
@@ -38,11 +41,9 @@ from toothscan.reconstruct.nurbs import (
     NurbsSurface,
     averaged_knots,
     chord_parameters,
-    fair_surface,
     fit_grid,
     fit_scattered,
     grid_parameters,
-    local_interpolation,
 )
 from toothscan.reconstruct.scan import Scan
 from toothscan.reconstruct.segment import (
@@ -69,7 +70,7 @@ class Options:
     max_ctrl: control points per direction at most (larger scans are approximated).
     flip: without nominal normals, the material lies on the (root to tip) x (toe to heel)
     side (a concave gear flank). parametrization: "auto" (nominal where the nominal flank
-    is known, else chord), "chord" (the papers) or "nominal" (needs the nominal flank).
+    is known, else chord), "chord" (the source paper) or "nominal" (needs the nominal flank).
     """
 
     segmentation: str = "auto"
@@ -115,7 +116,7 @@ def nominal_normals(scan: Scan, flank: Flank | None) -> np.ndarray | None:
     if scan.normals is not None:
         return scan.normals
     if flank is not None:
-        return np.asarray(flank.project(scan.centres)[1], float)
+        return np.asarray(flank.project(scan.centres).normal, float)
     return None
 
 
@@ -126,8 +127,8 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def compensate(scan: Scan, probe_radius: float, normals: np.ndarray | None,
                flank: Flank | None = None, flip: bool = False,
                reference: tuple[np.ndarray, np.ndarray] | None = None) -> Compensated:
-    """Probe compensation p = c - r n (SPEC 4.1): nominal normal first, then refined once
-    with the inertia normal of the measured mesh.
+    """Probe compensation p = c - r n (docs/reconstruction.md §4.1): nominal normal first,
+    then refined once with the inertia normal of the measured mesh.
 
     The inertia normal of a vertex whose fan is not centrally symmetric (mesh boundary,
     irregular strips) is biased to first order in spacing / curvature radius; the bias is
@@ -162,8 +163,10 @@ def compensate(scan: Scan, probe_radius: float, normals: np.ndarray | None,
     p0 = c - r * n0
     uv = parameters(scan, p0)
     if flank is not None:
-        ref_p, ref_n = reference if reference is not None else (
-            np.asarray(a, float) for a in flank.project(c)[:2])
+        if reference is None:
+            proj = flank.project(c)
+            reference = np.asarray(proj.foot, float), np.asarray(proj.normal, float)
+        ref_p, ref_n = reference
     else:
         ref = robust_fit(p0, uv)
         ref_p, ref_n = ref.points(uv), ref.normals(uv)
@@ -203,8 +206,9 @@ def check_radius_against_flank(scan: Scan, probe_radius: float, flank: Flank
     """The probe centres must lie about one radius outside the nominal flank. Returns the
     nominal normals at the centres (the scan's where given) and the nominal feet and normals
     of the centres."""
-    foot, normals, _, _, dist = (np.asarray(a, float) for a in flank.project(scan.centres))
-    off = float(np.median(dist))
+    proj = flank.project(scan.centres)
+    foot, normals = np.asarray(proj.foot, float), np.asarray(proj.normal, float)
+    off = float(np.median(proj.distance))
     if abs(off - probe_radius) > max(0.25 * probe_radius, 0.05):
         raise BadInput(f"{scan.source}: probe radius {probe_radius:g} mm does not fit the data "
                        f"(the probe centres lie {off:.4g} mm from the nominal flank)")
@@ -252,7 +256,7 @@ def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
               prior: tuple[np.ndarray, np.ndarray] | None = None) -> NurbsSurface:
     """Bicubic surface through the points.
 
-    Chord-length parameters (the papers): global interpolation on grids, least squares
+    Chord-length parameters (the source paper): global interpolation on grids, least squares
     otherwise. With a ``prior`` (uv (K, 2), points (K, 3): the nominal flank plus its fitted
     form terms on a grid over the parameter square) the parameters are the nominal
     (profile, face) of the points; the surface is the prior's fit plus a least-squares
@@ -302,7 +306,8 @@ def build_surface(
     flank: Flank | None = None,
     opts: Options | None = None,
 ) -> Result:
-    """Run SPEC 4.1-4.6 and 4.8 on a scan (no validation metrics; see :func:`reconstruct`)."""
+    """Run docs/reconstruction.md §4.1-§4.6 and §4.8 on a scan (no validation metrics; see
+    :func:`reconstruct`)."""
     opts = opts or Options()
     t0 = time.perf_counter()
     normals, reference = scan.normals, None
@@ -385,9 +390,9 @@ def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmenta
         nr = np.concatenate([nr] + [comp.normals[g].mean(axis=1) for g in groups])
         w = np.concatenate([w, np.full(len(dense_uv), 0.25)])
         check = np.concatenate([check, np.zeros(len(dense_uv), dtype=bool)])
-    model, info = local_interpolation(model, uv_t, tg, nr, tol, check, w, max_ctrl=max_ctrl,
-                                      min_span=data_spacing(uv, faces))
-    return model, info, dense_uv
+    fit = local_interpolation(model, uv_t, tg, nr, tol, check, w, max_ctrl=max_ctrl,
+                              min_span=data_spacing(uv, faces))
+    return fit.surface, fit.info, dense_uv
 
 
 def data_spacing(uv: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
@@ -407,7 +412,7 @@ def compensate_validation(val: Scan, probe_radius: float, model: NurbsSurface,
     the model normal at the foot of the probe centre (the centre surface is the offset)."""
     n = nominal_normals(val, flank)
     if n is None:
-        _, _, n, _ = model.closest(val.centres, uv_guess)
+        n = model.closest(val.centres, uv_guess).normal
     return val.centres - probe_radius * n
 
 
@@ -438,7 +443,7 @@ def measured_area_mask(comp: Compensated, points: np.ndarray, foot: np.ndarray,
 
 def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray] | None,
              flank: Flank | None) -> dict[str, dict[str, Any]]:
-    """Validation metrics (SPEC 4.7) for the baseline and toothscan, in µm.
+    """Validation metrics (docs/reconstruction.md §4.7) for the baseline and toothscan, in µm.
 
     Δe = | |p| - |p'| | (origin dependent), the normal distance from the validation point p'
     to each model, and, when ``truth`` (signed distance to the true flank, mm) is given, the
@@ -453,7 +458,8 @@ def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray
     _, near = tree.query(val.centres)
     pv = compensate_validation(val, result.probe_radius, model, result.uv[near], flank)
     _, near = tree.query(pv)
-    uv_f, foot, _, dist = model.closest(pv, result.uv[near])
+    on_model = model.closest(pv, result.uv[near])
+    foot, dist = on_model.foot, on_model.distance
     q, dq, fq, bary = closest_points_on_mesh(comp.points, comp.faces, pv)
     inside, beyond = measured_area_mask(comp, pv, q, fq, bary)
     de_t = np.linalg.norm(foot, axis=1) - np.linalg.norm(pv, axis=1)

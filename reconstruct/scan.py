@@ -6,8 +6,6 @@ each line root to tip. The CSV format is documented in ``docs/csv-format.md``.
 
 from __future__ import annotations
 
-import csv
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,9 +13,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from toothscan.geometry.errors import BadInput
+from toothscan.reconstruct.points_csv import PointsTable, read_points_table
 
-REQUIRED = ("line", "index", "x", "y", "z")
-NORMAL_COLUMNS = ("nx", "ny", "nz")
 MIN_LINES = 4
 MIN_POINTS = 4
 DUPLICATE_TOL = 1e-6  # mm: two probe centres closer than this are the same point
@@ -165,58 +162,11 @@ def _running_index(line: np.ndarray) -> np.ndarray:
 
 
 def read_points_csv(path: str | Path, min_lines: int = MIN_LINES) -> Scan:
-    """Read a points CSV (header, columns line,index,x,y,z[,nx,ny,nz]) into a validated Scan."""
-    path = Path(path)
-    name = str(path)
-    try:
-        handle = path.open(newline="")
-    except OSError as exc:
-        raise BadInput(f"{name}: cannot read ({exc.strerror})") from None
-    with handle:
-        reader = csv.reader(handle)
-        header = next(reader, None)
-        if header is None:
-            raise BadInput(f"{name}:1:1: empty file, expected a header with {','.join(REQUIRED)}")
-        header = [h.strip().lower() for h in header]
-        missing = [c for c in REQUIRED if c not in header]
-        if missing:
-            raise BadInput(f"{name}:1:1: missing column {missing[0]!r} (need {','.join(REQUIRED)})")
-        have_n = [c in header for c in NORMAL_COLUMNS]
-        if any(have_n) and not all(have_n):
-            lacking = NORMAL_COLUMNS[have_n.index(False)]
-            raise BadInput(f"{name}:1:1: missing column {lacking!r} (nx,ny,nz go together)")
-        cols = list(REQUIRED) + (list(NORMAL_COLUMNS) if all(have_n) else [])
-        pos = [header.index(c) for c in cols]
-        values: list[list[float]] = []
-        rows: list[int] = []
-        for row_no, row in enumerate(reader, start=2):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            if len(row) < len(header):
-                raise BadInput(f"{name}:{row_no}:{len(row) + 1}: row has {len(row)} cells, "
-                               f"header has {len(header)}")
-            values.append([_number(row[p], name, row_no, p + 1, c) for p, c in zip(pos, cols,
-                                                                                   strict=True)])
-            rows.append(row_no)
-    if not values:
-        raise BadInput(f"{name}:2:1: no data rows")
-    a = np.asarray(values)
-    cols_pos = {c: p + 1 for p, c in zip(pos, cols, strict=True)}
-    for c in ("line", "index"):
-        frac = a[:, cols.index(c)] != np.round(a[:, cols.index(c)])
-        if frac.any():
-            r = int(np.argmax(frac))
-            raise BadInput(f"{name}:{rows[r]}:{cols_pos[c]}: {c} must be an integer")
-    normals = a[:, 5:8] if a.shape[1] == 8 else None
-    return Scan.from_arrays(a[:, 2:5], a[:, 0].astype(np.int64), a[:, 1].astype(np.int64),
-                            normals, np.asarray(rows), name, min_lines)
+    """Read a points CSV (docs/csv-format.md) into a validated Scan."""
+    return scan_of_table(read_points_table(path), min_lines)
 
 
-def _number(cell: str, name: str, row: int, col: int, column: str) -> float:
-    try:
-        value = float(cell)
-    except ValueError:
-        raise BadInput(f"{name}:{row}:{col}: {column} is not a number ({cell.strip()!r})") from None
-    if not math.isfinite(value):
-        raise BadInput(f"{name}:{row}:{col}: {column} is not a finite number ({cell.strip()!r})")
-    return value
+def scan_of_table(table: PointsTable, min_lines: int = MIN_LINES) -> Scan:
+    """The validated Scan of a points table (its rows in file order)."""
+    return Scan.from_arrays(table.xyz, table.line, table.index, table.normals, table.rows,
+                            table.source, min_lines)

@@ -1,4 +1,4 @@
-"""Segmentation of the measured mesh by region growing (SPEC 4.4).
+"""Segmentation of the measured mesh by region growing (docs/reconstruction.md §4.4).
 
 Two variants:
 
@@ -65,8 +65,9 @@ def segment_papers(
     angle: float | None = None,
     min_region: float = 0.05,
 ) -> Segmentation:
-    """The papers' variant on the measured mesh; regions with fewer than ``min_region`` of the
-    triangles are not smooth. ``angle`` (rad) defaults to 3x the median neighbour angle."""
+    """The source paper's variant on the measured mesh; regions with fewer than
+    ``min_region`` of the triangles are not smooth. ``angle`` (rad) defaults to 3x the
+    median neighbour angle."""
     nrm, area, _ = face_geometry(vertices, faces)
     nb = face_neighbours(faces, len(vertices))
     f, k = np.nonzero(nb >= 0)

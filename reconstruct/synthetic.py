@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from toothscan.geometry.flank import Projection
 from toothscan.reconstruct.scan import Scan
 
 
@@ -70,7 +71,7 @@ class SyntheticFlank:
         pp = self.half_profile * np.stack([zero, one, zy], axis=-1)
         return pt, n, pf, pp
 
-    def project(self, points: np.ndarray):
+    def project(self, points: np.ndarray) -> Projection:
         """Closest nominal point: foot, normal, face, profile, signed distance (> 0 outside)."""
         q = np.atleast_2d(points)
         f = -q[:, 0] / self.half_face
@@ -89,7 +90,7 @@ class SyntheticFlank:
             if max(np.abs(df).max(), np.abs(dp).max()) < 1e-14:
                 break
         foot, n = self.evaluate(f, p)
-        return foot, n, f, p, np.einsum("ij,ij->i", q - foot, n)
+        return Projection(foot, n, f, p, np.einsum("ij,ij->i", q - foot, n))
 
     def displacement(self, f: np.ndarray, p: np.ndarray) -> np.ndarray:
         """d(face, profile) mm: form terms (reconstruct.deviations.form_basis) minus wear."""
@@ -121,8 +122,8 @@ class SyntheticFlank:
 
     def true_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (mm) of points from the true flank (first order in d)."""
-        _, _, f, p, dist = self.project(points)
-        return dist - self.displacement(f, p)
+        proj = self.project(points)
+        return proj.distance - self.displacement(proj.face, proj.profile)
 
     def lines(self, n_lines: int, m: int, slant: float = 0.3,
               face: tuple[float, float] = (-0.85, 0.85)) -> tuple[np.ndarray, np.ndarray]:

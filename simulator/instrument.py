@@ -1,9 +1,14 @@
-"""The simulated gear measuring instrument (transport-free; the protocol servers wrap it).
+"""The simulated gear measuring instrument: an :class:`~toothscan.drivers.instrument.Instrument`
+in this process (``sim://``), and the machine behind the protocol servers.
 
-:class:`SimInstrument` holds one member (default the gear) with both flanks of all teeth, each
-the nominal flank displaced by the scenario's deviation (:mod:`simulator.scenarios`), and a
-ball probe (:mod:`simulator.probe`). Coordinates are mm in the member frame (z along the axis);
-tooth k is tooth 0 rotated by 2πk/teeth about z.
+:class:`SimInstrument` implements the instrument interface (batches of validated samples,
+alarms as :class:`~toothscan.drivers.instrument.InstrumentAlarm`) on top of its machine-level
+calls :meth:`SimInstrument.scan_samples` and :meth:`SimInstrument.probe_sample`, which the
+serial, Modbus and other servers use sample by sample. It holds one member (default the
+gear) with both flanks of all teeth, each the nominal flank displaced by the scenario's
+deviation (:mod:`simulator.scenarios`), and a ball probe (:mod:`simulator.probe`).
+Coordinates are mm in the member frame (z along the axis); tooth k is tooth 0 rotated by
+2πk/teeth about z.
 
 Targets. A probe-centre target c0 with approach normal a is assigned to the tooth and flank side
 whose nominal surface is nearest to it: the tooth from the angle about z of the aimed surface
@@ -58,7 +63,15 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from toothscan.drivers.instrument import Identity, Status
+from toothscan.drivers.instrument import (
+    Identity,
+    Instrument,
+    InstrumentAlarm,
+    InstrumentError,
+    SampleBatch,
+    Status,
+)
+from toothscan.geometry.design import Design
 from toothscan.geometry.errors import BadInput
 from toothscan.simulator.faults import FaultConfig
 from toothscan.simulator.probe import Contact, touch
@@ -87,6 +100,10 @@ MAX_WAIT_S = 2.0
 """Longest single real sleep, s."""
 RECORD_LIMIT = 1_000_000
 """Samples kept in :attr:`SimInstrument.record` (the oldest are dropped beyond this)."""
+BATCH = 256
+"""Samples per :meth:`SimInstrument.scan_line` batch at most."""
+BATCH_S = 0.05
+"""s: a batch is delivered at the latest this long after its first sample."""
 MODEL = "toothscan-sim"
 FIRMWARE = "0.1.0"
 PROTOCOL_VERSION = "1"
@@ -134,7 +151,7 @@ def _zigzag(n: int) -> int:
     return 2 * n if n >= 0 else -2 * n - 1
 
 
-class SimInstrument:
+class SimInstrument(Instrument):
     """A simulated gear measuring instrument with a worn member and a ball probe.
 
     ``design`` is a geometry Design; ``flanks`` (optional) gives the two tooth-0 nominal flanks
@@ -147,7 +164,7 @@ class SimInstrument:
 
     def __init__(
         self,
-        design: Any,
+        design: Design | None,
         scenario: str | Scenario = "severe",
         seed: int = 0,
         noise_um: float = 0.3,
@@ -188,6 +205,7 @@ class SimInstrument:
         self._homed = False
         self._alarm = (0, "")
         self._position = np.array(self._home)
+        self.url = "sim://"
 
     # -- geometry helpers ------------------------------------------------------------------
     def _build_lookup(self) -> None:
@@ -255,10 +273,54 @@ class SimInstrument:
             centres[sel] = np.einsum("mji,mj->mi", turn, con.centre)
         return centres, code
 
-    # -- commands --------------------------------------------------------------------------
-    def identity(self) -> Identity:
+    # -- the Instrument interface ----------------------------------------------------------
+    def connect(self) -> None:
+        """Nothing to connect in process."""
+
+    def close(self) -> None:
+        """The simulator keeps its state (position, sequence numbers) across reconnects."""
+
+    def identify(self) -> Identity:
         return Identity(model=MODEL, firmware=FIRMWARE, protocol_version=PROTOCOL_VERSION,
-                        serial_number=f"SIM-{self.seed:06d}", probe_radius=self._radius)
+                        serial_number=f"SIM-{self.seed:06d}", probe_radius=self._radius,
+                        design_hash=getattr(self.design, "hash", ""))
+
+    def scan_line(self, line_id: int, probe_centres: np.ndarray,
+                  normals: np.ndarray) -> Iterator[SampleBatch]:
+        """Batches of at most :data:`BATCH` samples or :data:`BATCH_S` seconds; on an alarm or
+        an abort the samples received so far are delivered first, then the error is raised."""
+        batch: list[tuple[int, int, np.ndarray]] = []
+        started = 0.0
+        error: InstrumentError | None = None
+        try:
+            for sample in self.scan_samples(line_id, probe_centres, normals):
+                if not batch:
+                    started = time.monotonic()
+                batch.append(sample)
+                if len(batch) >= BATCH or time.monotonic() - started >= BATCH_S:
+                    yield _batch(line_id, batch)
+                    batch = []
+        except (SimAlarm, SimAborted) as exc:
+            error = self._error("scan_line", exc)
+        if batch:
+            yield _batch(line_id, batch)
+        if error is not None:
+            raise error
+
+    def probe_point(self, probe_centre: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        try:
+            _, xyz = self.probe_sample(probe_centre, normal)
+        except (SimAlarm, SimAborted) as exc:
+            raise self._error("probe_point", exc) from exc
+        return np.asarray(xyz, dtype=float)
+
+    def _error(self, command: str, exc: SimAlarm | SimAborted) -> InstrumentError:
+        """``SimAlarm`` as :class:`InstrumentAlarm`, ``SimAborted`` as InstrumentError."""
+        if isinstance(exc, SimAlarm):
+            return InstrumentAlarm(self.url, command, str(exc), exc.code, exc.text)
+        return InstrumentError(self.url, command, str(exc), "aborted")
+
+    # -- machine-level commands (the protocol servers use these) ---------------------------
 
     def status(self) -> Status:
         code, text = self._alarm
@@ -278,7 +340,15 @@ class SimInstrument:
         self._abort.set()
 
     def home(self) -> None:
-        """Move to home and reference the axes; clears an alarm."""
+        """Move to home and reference the axes; clears an alarm. As an Instrument call
+        (``sim://``) an alarm or abort raises :class:`InstrumentError`."""
+        try:
+            self.home_axes()
+        except (SimAlarm, SimAborted) as exc:
+            raise self._error("home", exc) from exc
+
+    def home_axes(self) -> None:
+        """:meth:`home` at machine level: raises SimAborted if aborted."""
         self._begin("moving")
         try:
             self._wait(np.linalg.norm(self._position - self._home) / self.timing.axis_speed)
@@ -287,8 +357,9 @@ class SimInstrument:
         finally:
             self._end()
 
-    def probe_point(self, probe_centre: np.ndarray, normal: np.ndarray) -> tuple[int, np.ndarray]:
-        """Probe one target; returns (seq, ball centre (3,) mm)."""
+    def probe_sample(self, probe_centre: np.ndarray, normal: np.ndarray
+                     ) -> tuple[int, np.ndarray]:
+        """Probe one target; returns (seq, ball centre (3,) mm). Raises SimAlarm, SimAborted."""
         c0, a = _targets(probe_centre, normal)
         self._begin("moving")
         try:
@@ -308,7 +379,7 @@ class SimInstrument:
         finally:
             self._end()
 
-    def scan_line(
+    def scan_samples(
         self, line_id: int, probe_centres: np.ndarray, normals: np.ndarray
     ) -> Iterator[tuple[int, int, np.ndarray]]:
         """Scan one line: yields (seq, index, ball centre (3,) mm) per target, in order, paced
@@ -399,6 +470,12 @@ class SimInstrument:
         self._position = xyz
         self.record.append((seq, int(line_id), int(index), xyz))
         return seq, xyz
+
+
+def _batch(line_id: int, samples: list[tuple[int, int, np.ndarray]]) -> SampleBatch:
+    seq, index, xyz = zip(*samples, strict=True)
+    return SampleBatch(line_id, np.array(seq, dtype=np.int64), np.array(index, dtype=np.int32),
+                       np.array(xyz, dtype=float).reshape(-1, 3))
 
 
 def _targets(probe_centres: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

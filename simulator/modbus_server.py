@@ -11,6 +11,7 @@ told otherwise, and :meth:`ModbusSimServer.stop` releases every port.
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 import time
 from dataclasses import dataclass
@@ -24,7 +25,10 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from toothscan.drivers import modbus_map as mm
 from toothscan.geometry.errors import BadInput
-from toothscan.simulator.instrument import SimAborted, SimAlarm
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimAborted, SimAlarm, SimInstrument
+
+logging.getLogger("pymodbus").addHandler(logging.NullHandler())  # no last-resort stderr noise
 
 E_ABORTED, E_INTERNAL = 8, 9
 DEAD_S = 0.1  # s a serial line stays dead after a "disconnect" fault
@@ -45,7 +49,7 @@ class _LineState:
 class ModbusInstrumentState:
     """The simulated instrument behind the register map; shared by all its Modbus servers."""
 
-    def __init__(self, instrument: Any, faults: Any = None) -> None:
+    def __init__(self, instrument: SimInstrument, faults: FaultConfig | None = None) -> None:
         self.inst = instrument
         self.faults = faults
         self._lock = threading.Lock()
@@ -59,7 +63,7 @@ class ModbusInstrumentState:
         self.error = 0
         self.point = (0, np.zeros(3))
         self._worker: threading.Thread | None = None
-        ident = instrument.identity()
+        ident = instrument.identify()
         self._identity = (
             [mm.MAGIC, mm.MAP_VERSION] + mm.str_to_regs(ident.model, 16)
             + mm.str_to_regs(ident.firmware, 8) + mm.str_to_regs(ident.serial_number, 8)
@@ -150,7 +154,7 @@ class ModbusInstrumentState:
     def _job(self, code: int, args: list[int], holding: list[int], start: int):
         """Validate a command; returns the motion to run on the worker (None if done)."""
         if code == mm.CMD_HOME:
-            return self.inst.home
+            return self.inst.home_axes
         if code == mm.CMD_SET_PROBE:
             self.inst.set_probe(float(mm.regs_to_mm(args[0:2])[0]))
             return None
@@ -169,7 +173,7 @@ class ModbusInstrumentState:
         raise BadInput(f"unknown command {code}")
 
     def _scan(self, line_id: int, centres: np.ndarray, normals: np.ndarray) -> None:
-        for seq, index, xyz in self.inst.scan_line(line_id, centres, normals):
+        for seq, index, xyz in self.inst.scan_samples(line_id, centres, normals):
             slot = int(seq) % mm.RING_SLOTS
             with self._lock:
                 self.ring_seq[slot] = int(seq) % (1 << 32)
@@ -184,7 +188,7 @@ class ModbusInstrumentState:
         self.line.state = "done"
 
     def _probe(self, centre: np.ndarray, normal: np.ndarray) -> None:
-        seq, xyz = self.inst.probe_point(centre, normal)
+        seq, xyz = self.inst.probe_sample(centre, normal)
         self.point = (int(seq) % (1 << 32), np.asarray(xyz, dtype=float))
 
     def _run(self, job: Any) -> None:

@@ -14,15 +14,15 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from toothscan.drivers import serial_codec as sc
 from toothscan.drivers.serial_driver import PROTOCOL
 from toothscan.geometry.errors import BadInput
-from toothscan.simulator.instrument import SimAborted, SimAlarm
-from toothscan.simulator.server_links import PtyLink, TcpLink
+from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimAborted, SimAlarm, SimInstrument
+from toothscan.simulator.server_links import PtyLink, TcpLink, TtyLink
 
 FLUSH_S = 0.02  # a partly filled sample frame leaves after at most this long
 CACHE = 64  # commands whose replies are kept for re-sent (same-tag) commands
@@ -71,9 +71,10 @@ class _Line:
 
 
 class SerialProtocolServer:
-    """The serial protocol over one link (a :class:`PtyLink` or a :class:`TcpLink`)."""
+    """The serial protocol over one link (a pseudo-terminal, a TCP port or a tty)."""
 
-    def __init__(self, instrument: Any, link: PtyLink | TcpLink, faults: Any = None,
+    def __init__(self, instrument: SimInstrument, link: PtyLink | TcpLink | TtyLink,
+                 faults: FaultConfig | None = None,
                  baud: int = 115200, pacing: bool = True) -> None:
         self.inst = instrument
         self.link = link
@@ -200,7 +201,7 @@ class SerialProtocolServer:
 
     def _identify(self, tag: int, args: list[str]) -> None:
         sc.expect_args(args, 0, "Identify")
-        i = self.inst.identity()
+        i = self.inst.identify()
         self._reply(tag, sc.call("# Identity", _clean(i.model), _clean(i.firmware), PROTOCOL,
                                  _clean(i.serial_number), float(i.probe_radius)))
 
@@ -252,14 +253,14 @@ class SerialProtocolServer:
 
     def _home(self, tag: int, args: list[str]) -> None:
         sc.expect_args(args, 0, "Home")
-        self._motion(tag, lambda: (self.inst.home(), ["%"])[1])
+        self._motion(tag, lambda: (self.inst.home_axes(), ["%"])[1])
 
     def _probe_point(self, tag: int, args: list[str]) -> None:
         sc.expect_args(args, 6, "ProbePoint")
         v = np.array([sc.arg_float(a, "coordinate") for a in args])
 
         def run() -> list[str]:
-            seq, xyz = self.inst.probe_point(v[:3], v[3:])
+            seq, xyz = self.inst.probe_sample(v[:3], v[3:])
             return [sc.call("# Point", int(seq) % sc.SEQ_MOD, *(float(c) for c in xyz)), "%"]
 
         self._motion(tag, run)
@@ -281,7 +282,7 @@ class SerialProtocolServer:
 
         def produce() -> None:
             try:
-                for item in self.inst.scan_line(line_id, rec.centres, rec.normals):
+                for item in self.inst.scan_samples(line_id, rec.centres, rec.normals):
                     samples.put(item)
             except BaseException as exc:  # noqa: BLE001 - handed to the sender
                 samples.put(exc)
@@ -403,14 +404,3 @@ def _clean(text: str) -> str:
     """Text safe inside a quoted argument: printable ASCII, no quote or backslash, ≤ 80 chars."""
     out = "".join(c if c.isascii() and c.isprintable() and c not in '"\\*' else "?" for c in text)
     return out[:80]
-
-
-def serve_pty(instrument: Any, **kw: Any) -> SerialProtocolServer:
-    """Start a server on a new pseudo-terminal; its path is ``.endpoint``."""
-    return SerialProtocolServer(instrument, PtyLink(), **kw).start()
-
-
-def serve_tcp(instrument: Any, host: str = "127.0.0.1", port: int = 0, **kw: Any
-              ) -> SerialProtocolServer:
-    """Start a server on a TCP port (``socket://host:port``; port 0 picks a free one)."""
-    return SerialProtocolServer(instrument, TcpLink(host, port), **kw).start()

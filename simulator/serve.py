@@ -9,10 +9,9 @@ Endpoint strings are what ``toothscan simulate`` prints: ``serial: /dev/pts/N``,
 
 from __future__ import annotations
 
-from typing import Any
-
 from toothscan.geometry.errors import BadInput
 from toothscan.simulator.faults import FaultConfig
+from toothscan.simulator.instrument import SimInstrument
 from toothscan.simulator.modbus_server import ModbusInstrumentState, ModbusSimServer
 from toothscan.simulator.serial_server import SerialProtocolServer
 from toothscan.simulator.server_links import PtyLink, PtyPair, TcpLink, TtyLink
@@ -30,8 +29,8 @@ def host_port(text: str, what: str) -> tuple[str, int]:
 class SimServers:
     """Protocol servers for one simulated instrument (all bind 127.0.0.1 unless told)."""
 
-    def __init__(self, instrument: Any, faults: FaultConfig | None = None, baud: int = 115200,
-                 pacing: bool = True, unit: int = 1) -> None:
+    def __init__(self, instrument: SimInstrument, faults: FaultConfig | None = None,
+                 baud: int = 115200, pacing: bool = True, unit: int = 1) -> None:
         self.inst = instrument
         self.faults = faults
         self.baud = baud
@@ -46,7 +45,7 @@ class SimServers:
         """Serial protocol on ``pty`` (a new pseudo-terminal), ``socket://HOST:PORT`` or a tty
         path; returns the endpoint clients open."""
         if where == "pty":
-            link: Any = PtyLink()
+            link: PtyLink | TcpLink | TtyLink = PtyLink()
         elif where.startswith("socket://"):
             link = TcpLink(*host_port(where, "serial endpoint"))
         elif where.startswith("/"):

@@ -86,7 +86,8 @@ class Wear:
         """Wear after ``km`` of running: ``depth`` = 8 µm·(km/2000)^0.75, band geometry fixed.
 
         Calibrated so the area deeper than 1 µm is about 36 % of the (face, profile) square at
-        2000 km and 40 % at 5000 km (the papers: 36.9 % and 40.1 %), peaks about 5.6 and 11 µm.
+        2000 km and 40 % at 5000 km (the source paper: 36.9 % and 40.1 %), peaks about 5.6 and
+        11 µm.
         """
         depth = 8e-3 * (km / REF_KM) ** 0.75 if km > 0.0 else 0.0
         return cls(depth=depth, centre=centre, slope=slope)

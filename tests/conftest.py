@@ -14,7 +14,7 @@ EXAMPLES = ROOT / "examples"
 
 @pytest.fixture(scope="session")
 def hypoid() -> Design:
-    """The source papers' 6 x 37 hypoid set (gear Formate)."""
+    """The source paper's 6 x 37 hypoid set (gear Formate)."""
     return load_design(EXAMPLES / "hypoid-6x37.toml")
 
 

@@ -12,9 +12,10 @@ from toothscan.report import comparison_rows
 
 
 def print_comparison(summary: dict, title: str, console: Console) -> None:
-    """The papers' Table 4 form: baseline against toothscan (and the papers' 5000 km)."""
+    """The source paper's Table 4 form: baseline against toothscan (and the source paper's
+    figures after 5000 km)."""
     table = Table(title=title)
-    for name in ("", "baseline (area-weighted)", "toothscan", "papers 5000 km"):
+    for name in ("", "baseline (area-weighted)", "toothscan", "source paper 5000 km"):
         table.add_column(name, justify="left" if not name else "right")
     for row in comparison_rows(summary):
         table.add_row(*row)

@@ -27,7 +27,7 @@ def derive(blank: Path, output: Path) -> None:
     notes = [line[1:].strip() for line in _leading_comments(blank)]
     header = "\n".join([
         f"Design derived by `toothscan design derive {blank.name}`: first-order basic",
-        "machine settings (SPEC 1.3) for the members with a [member.cutter] table.",
+        "machine settings (docs/geometry.md §1.3) for the members with a [member.cutter] table.",
         "Units: mm and degrees, as the key names say.",
         *([""] + [f"From {blank.name}:"] + notes if notes else []),
     ])

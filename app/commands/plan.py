@@ -54,7 +54,7 @@ def _teeth(text: str) -> list[int]:
 def plan(design_path: Path, member: str, flank: str, kind: str, n_lines: int, n_points: int,
          n_validation: int, rows: int, cols: int, probe_radius: float, teeth: str,
          face_margin: float, profile_margin: float, output: Path, plot: Path | None) -> None:
-    """Plan a scan of DESIGN's flank along contact lines (the papers' way) or on a grid."""
+    """Plan a scan of DESIGN's flank along contact lines (the source paper's way) or on a grid."""
     design = load_design(design_path)
     start = time.perf_counter()
     if kind == "contact-lines":
@@ -70,7 +70,7 @@ def plan(design_path: Path, member: str, flank: str, kind: str, n_lines: int, n_
                f"{scan.n_targets} targets, probe radius {probe_radius:g} mm "
                f"({elapsed * 1000:.0f} ms) -> {output}")
     if plot is not None:
-        from toothscan.plan_plot import plot_plan
+        from toothscan.plots import plot_plan
 
         plot_plan(scan, design, plot)
         click.echo(f"picture: {plot}")

@@ -35,10 +35,10 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
                 flank: str, validation: Path | None, segmentation: str,
                 tolerance: float | None, flip_normals: bool, output: Path, step: bool) -> None:
     """Build the NURBS model, wear segmentation, deviation maps and report of POINTS.csv."""
-    from toothscan.reconstruct.outputs import write_outputs
     from toothscan.reconstruct.pipeline import Options
     from toothscan.reconstruct.pipeline import reconstruct as run
     from toothscan.reconstruct.scan import read_points_csv
+    from toothscan.report import write_report
 
     if not math.isfinite(probe_radius) or probe_radius < 0:
         raise BadInput(f"--probe-radius {probe_radius!r}: expected a number of mm >= 0")
@@ -55,7 +55,7 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
     opts = Options(segmentation=segmentation, flip=flip_normals,
                    tolerance=None if tolerance is None else tolerance * 1e-3)
     result = run(scan, probe_radius, nominal, val, opts=opts)
-    files = write_outputs(result, output, step=step)
+    files = write_report(result, output, source=str(points_csv), step=step)
     s = result.summary
     click.echo(f"{scan.n_lines} lines, {len(scan.centres)} points -> {output}/ "
                f"(wear area {100 * s['area_ratio']:.1f} %, {s['toothscan']['time_s']:.2f} s)")

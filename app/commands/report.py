@@ -7,7 +7,7 @@ import click
 from toothscan.acquisition.store import RunStore
 from toothscan.commands._stored import stored_run_options
 from toothscan.rebuild import rebuild
-from toothscan.report import write_run_report
+from toothscan.report import write_report
 
 
 @click.command()
@@ -17,5 +17,5 @@ def report(run: str, db: str, output: str, design_path: str | None, tooth: int |
     """Rebuild a stored run offline and write its report."""
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)
-    files = write_run_report(built, output)
+    files = write_report(built.result, output, built=built)
     click.echo(f"{built.run_id}: {files['report']}")

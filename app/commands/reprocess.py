@@ -16,12 +16,12 @@ from toothscan.rebuild import rebuild
 def reprocess(run: str, db: str, output: str, design_path: str | None, tooth: int | None,
               flank: str | None) -> None:
     """Rebuild the model of a stored run from its documents (the live path, offline)."""
-    from toothscan.reconstruct.outputs import write_outputs
+    from toothscan.report import write_report
 
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)
     result = built.result
-    files = write_outputs(result, output)
+    files = write_report(result, output, built=built)
     click.echo(f"{built.run_id}: tooth {built.tooth} {built.flank}, {result.scan.n_lines} lines, "
                f"{len(result.scan.centres)} points -> {Path(output)}/ ({len(files)} files, "
                f"wear area {100 * result.summary['area_ratio']:.1f} %)")

@@ -7,6 +7,7 @@ import sys
 import click
 
 from toothscan.acquisition.engine import RunResult
+from toothscan.acquisition.resume import ResumeState
 from toothscan.acquisition.store import RunStore
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.plan import ScanPlan
@@ -61,7 +62,7 @@ def resume(run: str, url: str, db: str, jsonl: str | None) -> None:
         if info["plan"] is None:
             raise BadInput(f"run {run_id} was imported without a plan: it cannot be resumed")
         plan = ScanPlan.from_dict(info["plan"], where=f"{db}:{run_id}.plan")
-        state = store.resume_state(run_id)
+        state = ResumeState.from_attempts(info["attempts"])
         instrument = connect_instrument(url)
         try:
             result = run_scan(plan, instrument, store, jsonl=jsonl, operator=info["operator"],

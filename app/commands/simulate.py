@@ -66,7 +66,7 @@ def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um:
             servers.add_modbus_rtu(where)
         for line in servers.endpoints:
             click.echo(line)
-        click.echo(f"serving {inst.identity().model} seed {seed} ({scenario}); "
+        click.echo(f"serving {inst.identify().model} seed {seed} ({scenario}); "
                    "stop with Ctrl-C", err=True)
         while not stop.wait(0.2):
             pass

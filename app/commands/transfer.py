@@ -9,7 +9,7 @@ import click
 
 from toothscan.acquisition.jsonl import JsonlWriter, read_jsonl
 from toothscan.acquisition.store import RunStore
-from toothscan.csvio import export_csv, import_csv
+from toothscan.csv_runs import export_csv, import_csv
 from toothscan.geometry.errors import BadInput
 
 

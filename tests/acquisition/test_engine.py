@@ -11,6 +11,7 @@ import pytest
 
 from tests.acquisition.helpers import ScriptedInstrument, flat_plan
 from toothscan.acquisition.engine import RunEngine
+from toothscan.acquisition.resume import ResumeState
 from toothscan.acquisition.store import RunStore
 from toothscan.geometry.errors import BadInput
 from toothscan.interrupt import ctrl_c_stops
@@ -84,7 +85,7 @@ def test_alarm_fails_the_run_with_the_reason(tmp_path):
     with RunStore(tmp_path / "runs.db") as store:
         result = run_scan(flat_plan(n_lines=5), inst, store, progress=False)
         info = store.run(result.run_id)
-        state = store.resume_state(result.run_id)
+        state = ResumeState.from_attempts(store.run(result.run_id)["attempts"])
     assert result.exit_status == "fail"
     assert result.reason == "instrument alarm 2: probe collision (line 3, attempt 1)"
     assert info["reason"] == result.reason and info["faults"][0]["kind"] == "alarm"

@@ -10,7 +10,7 @@ from tests.acquisition.helpers import cli, sim_url
 from toothscan.acquisition.store import RunStore
 from toothscan.geometry.plan import ScanPlan
 from toothscan.instruments import connect_instrument
-from toothscan.reconstruct.live import LiveReconstruction, reconstruct_documents
+from toothscan.live import LiveReconstruction, reconstruct_documents
 from toothscan.run import run_scan
 
 

@@ -207,5 +207,5 @@ def test_injected_alarm_keeps_every_sample_the_simulator_sent(sim_plan, design_p
     assert result.exit_status == "fail" and "(injected) (line 2, attempt 1)" in result.reason
     with sqlite3.connect(tmp_path / "runs.db") as con:
         stored = sorted(r[0] for r in con.execute("SELECT seq FROM samples"))
-    sent = sorted(seq for seq, *_ in instrument.sim.record)
+    sent = sorted(seq for seq, *_ in instrument.record)
     assert stored == sent and result.n_received == len(sent) == result.n_samples + 5

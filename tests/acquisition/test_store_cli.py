@@ -7,6 +7,7 @@ import sqlite3
 import pytest
 
 from tests.acquisition.helpers import ScriptedInstrument, cli, flat_plan
+from toothscan.acquisition.resume import ResumeState
 from toothscan.acquisition.store import RunStore
 from toothscan.run import run_scan
 
@@ -134,12 +135,23 @@ def test_jsonl_import_is_all_or_nothing(db, tmp_path, capsys):
     assert code == 2 and "already in" in err
 
 
+def _rows(*lines: tuple[int, int, str]) -> str:
+    """CSV text: a header and one row per (line, index, z) with x, y distinct per row."""
+    return "line,index,x,y,z\n" + "".join(f"{ln},{ix},{ln},{ix},{z}\n" for ln, ix, z in lines)
+
+
+FOUR = [(0, k, "3") for k in range(4)]
+
+
+# The same reader and rules as ``toothscan reconstruct`` (docs/csv-format.md).
 @pytest.mark.parametrize("text, message", [
-    ("line,index,x,y\n", "x.csv:1: missing column 'z'"),
-    ("line,index,x,y,z\n0,0,1,2,3\n0,0,1,2,4\n", "x.csv:3: index 0 does not increase"),
-    ("line,index,x,y,z\n0,0,1,2,3\n1,0,1,2,oops\n", "x.csv:3: z = 'oops' is not a finite"),
-    ("line,index,x,y,z\n0,0,1,2,3\n1,0,1,2,3\n0,1,1,2,3\n", "x.csv:4: line 0 appears twice"),
-    ("line,index,x,y,z,nx\n", "x.csv:1: nx, ny and nz go together"),
+    ("line,index,x,y\n", "x.csv:1:1: missing column 'z'"),
+    (_rows(*FOUR, (0, 3, "4")), "x.csv:6:2: index 3 out of order in line 0"),
+    (_rows(*FOUR, (1, 0, "oops")), "x.csv:6:5: z is not a number ('oops')"),
+    (_rows(*FOUR, *[(1, k, "3") for k in range(4)], (0, 9, "3")),
+     "x.csv:10:1: line 0 out of order (after line 1"),
+    (_rows(*FOUR[:3]), "x.csv:2:1: line 0 has 3 points, at least 4 needed"),
+    ("line,index,x,y,z,nx\n", "x.csv:1:1: missing column 'ny' (nx,ny,nz go together)"),
 ])
 def test_malformed_csv_names_file_and_line(tmp_path, capsys, text, message):
     path = tmp_path / "x.csv"
@@ -161,7 +173,7 @@ def test_live_jsonl_of_a_resumed_run_imports_as_the_stored_run(tmp_path, capsys)
     with RunStore(tmp_path / "runs.db") as store:
         first = run_scan(plan, ScriptedInstrument(alarm_line=2), store, progress=False,
                          jsonl=live)
-        state = store.resume_state(first.run_id)
+        state = ResumeState.from_attempts(store.run(first.run_id)["attempts"])
         again = run_scan(plan, ScriptedInstrument(), store, progress=False, jsonl=live,
                          run_id=first.run_id, resume=state)
     assert (first.exit_status, again.exit_status, again.n_lines) == ("fail", "success", 4)

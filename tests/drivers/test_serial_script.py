@@ -66,9 +66,8 @@ class ScriptedLink:
 
 @contextmanager
 def expected_protocol(script: list[tuple[bytes, list]], retries: int = 3):
-    inst = SerialInstrument("serial:///dev/scripted", "/dev/scripted", timeout=0.05,
+    inst = SerialInstrument("serial:///dev/scripted", ScriptedLink(script), timeout=0.05,
                             retries=retries, backoff=0.0)
-    inst.link = ScriptedLink(script)  # type: ignore[assignment]
     events: list = []
     inst.fault_listener = events.append
     inst.events = events  # type: ignore[attr-defined]

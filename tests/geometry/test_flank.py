@@ -1,4 +1,4 @@
-"""Nominal flank checks of SPEC 1.6 on the example designs."""
+"""Nominal flank checks of docs/geometry.md §1.6 on the example designs."""
 
 from __future__ import annotations
 

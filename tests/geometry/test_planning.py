@@ -1,4 +1,4 @@
-"""Contact lines, contact angle and scan plans (SPEC 1.5, 1.6 and 2)."""
+"""Contact lines, contact angle and scan plans (docs/geometry.md §1.5, §1.6 and §2)."""
 
 from __future__ import annotations
 
@@ -62,7 +62,8 @@ def test_contact_angle_is_the_physical_root_of_the_meshing_function(hypoid: Desi
 
 
 def test_hypoid_pinion_radii_match_the_source_set(hypoid: Design) -> None:
-    """SPEC 1.5: the physical root puts the 6 x 37 gear's points 20-45 mm from the pinion axis."""
+    """docs/geometry.md §1.5: the physical root puts the 6 x 37 gear's points 20-45 mm from
+    the pinion axis."""
     pair = gear_pair(hypoid)
     fl = nominal_flank(hypoid, "gear", "convex")
     p, n = fl.evaluate(*np.meshgrid(np.linspace(-0.9, 0.9, 7), np.linspace(-0.9, 0.9, 7)))

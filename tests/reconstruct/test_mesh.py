@@ -1,4 +1,4 @@
-"""Triangulation between scan lines and inertia normals (SPEC 4.2, 4.3)."""
+"""Triangulation between scan lines and inertia normals (docs/reconstruction.md §4.2, §4.3)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""NURBS model: independent evaluation, fairing, local interpolation, model.json (SPEC 4.5-4.6)."""
+"""NURBS model: independent evaluation, fairing, local interpolation, model.json
+(docs/reconstruction.md §4.5-§4.6)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,14 @@ import json
 import numpy as np
 from scipy.interpolate import BSpline, make_interp_spline
 
+from toothscan.reconstruct.fairing import fair_surface, farin_fair_curve
+from toothscan.reconstruct.local_interpolation import local_interpolation
 from toothscan.reconstruct.nurbs import (
+    Closest,
     NurbsSurface,
     averaged_knots,
-    fair_surface,
-    farin_fair_curve,
     fit_grid,
     grid_parameters,
-    local_interpolation,
 )
 
 
@@ -82,8 +83,12 @@ def test_derivatives_and_closest_point():
     fd_v = (surf.points(uv + [0, h]) - surf.points(uv - [0, h])) / (2 * h)
     assert np.abs(su - fd_u).max() < 1e-6 and np.abs(sv - fd_v).max() < 1e-6
     q = s + 0.01 * surf.normals(uv)
-    uv2, foot, n, dist = surf.closest(q, uv + 0.02)
-    assert np.abs(dist - 0.01).max() < 1e-10 and np.abs(uv2 - uv).max() < 1e-8
+    fp = surf.closest(q, uv + 0.02)
+    assert isinstance(fp, Closest)
+    assert np.abs(fp.distance - 0.01).max() < 1e-10 and np.abs(fp.uv - uv).max() < 1e-8
+    assert np.abs(fp.foot - s).max() < 1e-10 and np.abs(fp.normal - surf.normals(uv)).max() < 1e-8
+    uv2, foot, n, dist = fp  # still a 4-tuple
+    assert uv2 is fp.uv and foot is fp.foot and n is fp.normal and dist is fp.distance
 
 
 def test_grid_interpolation_is_exact():
@@ -133,7 +138,9 @@ def test_fairing_is_capped_and_keeps_smooth_surfaces():
     assert np.linalg.norm(faired.control - surf.control, axis=-1).max() <= 5e-4 + 1e-15
 
 
-def test_local_interpolation_reaches_tolerance():
+def _worn_patch() -> tuple[NurbsSurface, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A coarse fit (8 x 6) of a 15 x 11 grid with a 4 µm dent: base surface, uv (K, 2),
+    points (K, 3) mm, the base normals (K, 3) and the wear mask (K,) around the dent."""
     v, u = np.meshgrid(np.linspace(0, 20, 11), np.linspace(0, 8, 15), indexing="ij")
     z = 0.01 * u**2 - 0.004 * np.exp(-((u - 4) ** 2 + (v - 10) ** 2) / 4)
     q = np.stack([u, v, z], -1)
@@ -141,13 +148,39 @@ def test_local_interpolation_reaches_tolerance():
     base = fit_grid(q, pu, pv, n_ctrl=(8, 6))
     uv = np.stack(np.meshgrid(pu, pv), -1).reshape(-1, 2)
     pts = q.reshape(-1, 3)
-    normals = base.normals(uv)
     wear = np.hypot(pts[:, 0] - 4, pts[:, 1] - 10) < 3
+    return base, uv, pts, base.normals(uv), wear
+
+
+def test_local_interpolation_reaches_tolerance():
+    base, uv, pts, normals, wear = _worn_patch()
     start = np.abs(np.einsum("ij,ij->i", pts - base.points(uv), normals))[wear].max()
     tol = 1e-4  # 0.1 µm
     assert start > 5 * tol
     targets = np.where(wear[:, None], pts, base.points(uv))
-    surf, info = local_interpolation(base, uv, targets, normals, tol, wear,
-                                     np.where(wear, 1.0, 0.1), max_iter=8)
-    _, _, _, dist = surf.closest(pts[wear], uv[wear])
+    fit = local_interpolation(base, uv, targets, normals, tol, wear,
+                              np.where(wear, 1.0, 0.1), max_iter=8)
+    surf, info = fit.surface, fit.info
+    dist = surf.closest(pts[wear], uv[wear]).distance
     assert info["within_tolerance"] and np.abs(dist).max() <= 1.05 * tol
+
+
+def test_local_interpolation_result_belongs_to_its_surface():
+    """fit.uv and fit.errors are those of fit.surface, also when weight trials were rejected
+    (a rejected trial must leave the parameters of the kept surface)."""
+    base, uv, pts, normals, wear = _worn_patch()
+    targets = np.where(wear[:, None], pts, base.points(uv))
+    fit = local_interpolation(base, uv, targets, normals, 1e-4, wear,
+                              np.where(wear, 1.0, 0.1), max_iter=8)
+    assert fit.info["weight_rejected"] >= 1
+    surf = fit.surface
+    assert fit.uv.shape == uv.shape and fit.errors.shape == (len(uv),)
+    # non-check points: the error at their (fixed) parameters; check points: at their feet
+    err = np.einsum("ij,ij->i", targets - surf.points(fit.uv), normals)
+    off = float(np.abs(fit.errors - err).max())
+    assert off < 1e-9, f"errors off the surface's by {off:.3g} mm"
+    again = surf.closest(targets[wear], fit.uv[wear])
+    moved = float(np.abs(again.uv - fit.uv[wear]).max())
+    assert moved < 1e-10, f"check points re-project by {moved:.3g} in uv"
+    assert np.abs(fit.uv[~wear] - uv[~wear]).max() == 0.0
+    assert fit.info["max_error_um"] == np.abs(fit.errors[wear]).max() * 1e3

@@ -1,4 +1,5 @@
-"""The pipeline on synthetic flanks: compensation, deviations, metrics (SPEC 4.1, 4.7, 4.8)."""
+"""The pipeline on synthetic flanks: compensation, deviations, metrics
+(docs/reconstruction.md §4.1, §4.7, §4.8)."""
 
 from __future__ import annotations
 
@@ -122,9 +123,9 @@ def test_outputs(worn, tmp_path):
     res = reconstruct(build, 1.0, worn, val, worn.true_distance, Options(segmentation="papers"))
     files = write_outputs(res, tmp_path, step=True)
     for name in ("model.json", "mesh.ply", "segmentation.json", "deviations.csv",
-                 "summary.json", "deviation.png", "segmentation.png", "errors.png",
-                 "report.html"):
+                 "summary.json"):
         assert (tmp_path / name).stat().st_size > 0
+    assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.html"))  # data only
     model = json.loads((tmp_path / "model.json").read_text())
     uv = np.random.default_rng(0).uniform(0, 1, (10, 2))
     ref = np.array([reference_point(model, u, v) for u, v in uv])
@@ -142,7 +143,6 @@ def test_outputs(worn, tmp_path):
     assert ("step" in files) == summary["step"].startswith("written")
     lines = (tmp_path / "deviations.csv").read_text().splitlines()
     assert len(lines) == len(build.centres) + 1 and lines[0].startswith("line,index,x,y,z")
-    assert 'href="model.json"' in (tmp_path / "report.html").read_text()
 
 
 @pytest.mark.parametrize("with_flank", [True, False])

@@ -1,4 +1,4 @@
-"""Segmentation by region growing against planted wear (SPEC 4.4)."""
+"""Segmentation by region growing against planted wear (docs/reconstruction.md §4.4)."""
 
 from __future__ import annotations
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
+from toothscan.geometry.flank import Projection
+
 
 class SpherePatch:
     def __init__(self, centre, radius, azimuth0, d_azimuth, d_elevation, convex, teeth=37):
@@ -41,7 +43,8 @@ class SpherePatch:
         u = x / rho[..., None]
         face = np.arcsin(np.clip(u[..., 2], -1, 1)) / self.del_
         profile = (np.arctan2(u[..., 1], u[..., 0]) - self.az0) / self.daz
-        return self.c + self.R * u, self.sign * u, face, profile, self.sign * (rho - self.R)
+        return Projection(self.c + self.R * u, self.sign * u, face, profile,
+                          self.sign * (rho - self.R))
 
     def axial(self, points):
         p = np.asarray(points, float)

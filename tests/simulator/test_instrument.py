@@ -45,21 +45,21 @@ def line(side="convex", tooth=0, n=31, face=0.0, radius=1.0, offset=0.0):
 
 
 def scan(inst, line_id, c0, a):
-    out = list(inst.scan_line(line_id, c0, a))
+    out = list(inst.scan_samples(line_id, c0, a))
     return (np.array([s for s, _, _ in out]), np.array([i for _, i, _ in out]),
             np.array([x for _, _, x in out]).reshape(-1, 3))
 
 
 def test_identity_and_status():
     inst = SimInstrument(None, "new", seed=12, flanks=FLANKS, timing=FAST)
-    ident = inst.identity()
+    ident = inst.identify()
     assert isinstance(ident, Identity) and ident.serial_number == "SIM-000012"
     st = inst.status()
     assert isinstance(st, Status) and st.state == "idle" and not st.homed
     inst.home()
     assert inst.status().homed
     inst.set_probe(2.5)
-    assert inst.status().probe_radius == 2.5 and inst.identity().probe_radius == 2.5
+    assert inst.status().probe_radius == 2.5 and inst.identify().probe_radius == 2.5
     for bad in (0.0, -1.0, float("nan"), 50.0):
         with pytest.raises(BadInput):
             inst.set_probe(bad)
@@ -69,7 +69,7 @@ def test_scan_before_home_raises_not_homed():
     inst = SimInstrument(None, "new", flanks=FLANKS, timing=FAST)
     c0, a = line()
     with pytest.raises(SimAlarm) as err:
-        list(inst.scan_line(0, c0, a))
+        list(inst.scan_samples(0, c0, a))
     assert err.value.code == ALARM_NOT_HOMED
     assert inst.status().state == "alarm" and inst.status().alarm_code == ALARM_NOT_HOMED
     inst.home()
@@ -101,7 +101,7 @@ def test_record_holds_what_was_sent_and_seq_runs_across_lines():
     s1, i1, x1 = scan(inst, 3, c0, a)
     s2, i2, x2 = scan(inst, 4, *line(face=0.5))
     assert np.array_equal(np.r_[s1, s2], np.arange(62))
-    seq, point_xyz = inst.probe_point(c0[10], a[10])
+    seq, point_xyz = inst.probe_sample(c0[10], a[10])
     assert seq == 62 and point_xyz.shape == (3,)
     assert len(inst.record) == 63
     assert [r[1] for r in inst.record] == [3] * 31 + [4] * 31 + [-1]
@@ -140,7 +140,7 @@ def test_overtravel_is_raised_before_motion():
     c0[20] = (500.0, 0.0, 0.0)
     out = []
     with pytest.raises(SimAlarm) as err:
-        out.extend(inst.scan_line(0, c0, a))
+        out.extend(inst.scan_samples(0, c0, a))
     assert err.value.code == ALARM_OVERTRAVEL and "target 20" in err.value.text
     assert out == [] and len(inst.record) == 0
     assert inst.status().alarm_code == ALARM_OVERTRAVEL
@@ -156,7 +156,7 @@ def test_collision_and_no_contact_stop_at_the_target(offset, code):
     c0[12] = bad_c0[12]
     out = []
     with pytest.raises(SimAlarm) as err:
-        out.extend(inst.scan_line(0, c0, a))
+        out.extend(inst.scan_samples(0, c0, a))
     assert err.value.code == code and "target 12" in err.value.text
     assert [i for _, i, _ in out] == list(range(12))
 
@@ -164,7 +164,7 @@ def test_collision_and_no_contact_stop_at_the_target(offset, code):
 def test_target_near_no_flank_is_no_contact():
     inst = make()
     with pytest.raises(SimAlarm) as err:
-        inst.probe_point(np.array([60.0, 40.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+        inst.probe_sample(np.array([60.0, 40.0, 0.0]), np.array([1.0, 0.0, 0.0]))
     assert err.value.code == ALARM_NO_CONTACT
 
 
@@ -192,12 +192,12 @@ def test_stuck_probe_repeats_a_point_then_alarms():
     c0, a = line()
     out = []
     with pytest.raises(SimAlarm) as err:
-        out.extend(inst.scan_line(0, c0, a))
+        out.extend(inst.scan_samples(0, c0, a))
     assert err.value.code == ALARM_STUCK
     assert [i for _, i, _ in out] == list(range(STUCK_REPEATS))
     assert all(np.array_equal(x, out[0][2]) for _, _, x in out)
     with pytest.raises(SimAlarm) as err:
-        inst.probe_point(c0[0], a[0])
+        inst.probe_sample(c0[0], a[0])
     assert err.value.code == ALARM_STUCK
 
 
@@ -225,7 +225,7 @@ def test_abort_stops_a_scan_from_another_thread():
     threading.Timer(0.15, inst.abort).start()
     t0 = time.monotonic()
     with pytest.raises(SimAborted):
-        for sample in inst.scan_line(0, c0, a):
+        for sample in inst.scan_samples(0, c0, a):
             got.append(sample)
     elapsed = time.monotonic() - t0
     assert 0.1 < elapsed < 0.6
@@ -249,9 +249,9 @@ def test_timing_paces_scans_by_the_accel_factor():
 def test_bad_input_is_rejected():
     inst = make()
     with pytest.raises(BadInput):
-        list(inst.scan_line(0, np.zeros((3, 2)), np.zeros((3, 2))))
+        list(inst.scan_samples(0, np.zeros((3, 2)), np.zeros((3, 2))))
     with pytest.raises(BadInput):
-        list(inst.scan_line(0, np.ones((3, 3)), np.zeros((3, 3))))
+        list(inst.scan_samples(0, np.ones((3, 3)), np.zeros((3, 3))))
     with pytest.raises(BadInput):
         Timing(scan_speed=0.0)
     with pytest.raises(BadInput):
@@ -263,7 +263,7 @@ def test_bad_input_is_rejected():
 def test_probe_radius_sets_the_contact_distance():
     inst = make(radius=2.0)
     c0, a = line(radius=2.0)
-    _, xyz = inst.probe_point(c0[15], a[15])
+    _, xyz = inst.probe_sample(c0[15], a[15])
     dist, _, _ = nearest_on(inst.true["convex"], xyz)
     assert abs(dist - 2.0) < 1e-6
 
@@ -332,7 +332,7 @@ def test_faulty_runs_repeat_bit_for_bit():
 
 def test_status_during_a_scan():
     inst = make()
-    scanning = inst.scan_line(0, *line())
+    scanning = inst.scan_samples(0, *line())
     next(scanning)
     assert inst.status().state == "scanning"
     scanning.close()

@@ -20,10 +20,14 @@ def true_flank(side="convex", scenario="pitted", seed=1):
 
 
 def targets(nominal, f, p, radius, tilt=0.0, offset=0.0, seed=0):
+    """Probe-centre targets ``offset`` mm beyond the nominal offset point, approached along
+    directions ``tilt`` rad off the nominal normal (in a random direction)."""
     P, N = nominal.evaluate(f, p)
     rng = np.random.default_rng(seed)
-    a = N + tilt * rng.normal(size=N.shape)
-    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    side = rng.normal(size=N.shape)
+    side -= np.einsum("ij,ij->i", side, N)[:, None] * N
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    a = np.cos(tilt) * N + np.sin(tilt) * side
     return P + (radius + offset) * N, a
 
 

@@ -1,4 +1,4 @@
-"""The plan picture: blank outline in the axial plane, the contact lines and the targets."""
+"""The plan picture (PNG): blank outline in the axial plane, the contact lines and the targets."""
 
 from __future__ import annotations
 

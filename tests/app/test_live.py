@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from toothscan.geometry.errors import BadInput
-from toothscan.reconstruct.live import LiveReconstruction, reconstruct_documents
+from toothscan.live import LiveReconstruction, reconstruct_documents
 from toothscan.reconstruct.pipeline import reconstruct
 from toothscan.reconstruct.scan import Scan
 

@@ -1,0 +1,210 @@
+"""The run store's database: schema, identification, and the stored form of a plan.
+
+One SQLite file holds many runs (docs/run-store.md). :class:`Database` opens or creates it,
+checks that it is a toothscan store of this schema version, and serializes access to its one
+connection; :func:`pack_plan` / :func:`unpack_plan` convert the plan column.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import sqlite3
+import struct
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from toothscan.geometry.errors import BadInput
+
+APPLICATION_ID = 0x54534331  # "TSC1"
+SCHEMA_VERSION = 1
+
+SCHEMA = """
+CREATE TABLE runs (
+    id INTEGER PRIMARY KEY,
+    run_id TEXT NOT NULL UNIQUE,
+    created REAL NOT NULL,
+    plan TEXT,
+    design_hash TEXT NOT NULL,
+    probe_radius REAL NOT NULL,
+    operator TEXT NOT NULL,
+    part TEXT NOT NULL,
+    status TEXT NOT NULL,
+    reason TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE sessions (
+    run INTEGER NOT NULL REFERENCES runs(id),
+    session INTEGER NOT NULL,
+    ord INTEGER NOT NULL,
+    started REAL NOT NULL,
+    instrument TEXT NOT NULL,
+    host TEXT NOT NULL,
+    pid INTEGER NOT NULL,
+    stop_ord INTEGER,
+    stopped REAL,
+    exit_status TEXT,
+    reason TEXT,
+    n_lines INTEGER,
+    n_samples INTEGER,
+    PRIMARY KEY (run, session)
+);
+CREATE TABLE lines (
+    run INTEGER NOT NULL REFERENCES runs(id),
+    line_id INTEGER NOT NULL,
+    pos INTEGER NOT NULL,
+    tooth INTEGER NOT NULL,
+    flank TEXT NOT NULL,
+    n_targets INTEGER NOT NULL,
+    PRIMARY KEY (run, line_id)
+) WITHOUT ROWID;
+CREATE TABLE targets (
+    run INTEGER NOT NULL,
+    line_id INTEGER NOT NULL,
+    idx INTEGER NOT NULL,
+    nx REAL NOT NULL, ny REAL NOT NULL, nz REAL NOT NULL,
+    PRIMARY KEY (run, line_id, idx)
+) WITHOUT ROWID;
+CREATE TABLE attempts (
+    run INTEGER NOT NULL,
+    line_id INTEGER NOT NULL,
+    attempt INTEGER NOT NULL,
+    ord INTEGER NOT NULL,
+    session INTEGER NOT NULL,
+    started REAL NOT NULL,
+    ended REAL,
+    n_samples INTEGER NOT NULL DEFAULT 0,
+    status TEXT NOT NULL,
+    PRIMARY KEY (run, line_id, attempt)
+) WITHOUT ROWID;
+CREATE TABLE samples (
+    run INTEGER NOT NULL,
+    line_id INTEGER NOT NULL,
+    attempt INTEGER NOT NULL,
+    idx INTEGER NOT NULL,
+    seq INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    PRIMARY KEY (run, line_id, attempt, idx)
+) WITHOUT ROWID;
+CREATE TABLE faults (
+    run INTEGER NOT NULL,
+    ord INTEGER NOT NULL,
+    line_id INTEGER,
+    kind TEXT NOT NULL,
+    command TEXT NOT NULL,
+    detail TEXT NOT NULL,
+    action TEXT NOT NULL,
+    time REAL NOT NULL,
+    PRIMARY KEY (run, ord)
+) WITHOUT ROWID;
+"""
+
+
+class Database:
+    """The store's SQLite connection (autocommit off by hand: ``BEGIN`` / ``commit``).
+
+    ``create`` makes the schema in an empty file; otherwise the file must be a toothscan store
+    of :data:`SCHEMA_VERSION`. Every failure is a :class:`BadInput` naming the file.
+    """
+
+    def __init__(self, path: str | Path, create: bool = True,
+                 synchronous: str = "NORMAL") -> None:
+        self.path = Path(path)
+        if not create and not self.path.exists():
+            raise BadInput(f"{self.path}: no such run store")
+        if synchronous not in ("NORMAL", "FULL"):
+            raise ValueError(f"synchronous={synchronous!r}: expected 'NORMAL' or 'FULL'")
+        self.lock = threading.RLock()
+        with self.errors():
+            self.conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        try:
+            with self.errors():
+                self._check_or_create(create)
+                self.conn.execute("PRAGMA journal_mode=WAL")
+                self.conn.execute(f"PRAGMA synchronous={synchronous}")
+        except BadInput:
+            self.conn.close()
+            raise
+
+    @contextmanager
+    def errors(self) -> Iterator[None]:
+        """SQLite failures as one-line BadInput naming the store."""
+        try:
+            yield
+        except sqlite3.DatabaseError as exc:
+            raise BadInput(f"{self.path}: not a usable toothscan run store ({exc})") from None
+
+    def _check_or_create(self, create: bool) -> None:
+        app_id = self.conn.execute("PRAGMA application_id").fetchone()[0]
+        n_tables = self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
+        if app_id == 0 and n_tables == 0 and create:
+            self.conn.executescript(
+                f"BEGIN; {SCHEMA} PRAGMA application_id={APPLICATION_ID}; "
+                f"PRAGMA user_version={SCHEMA_VERSION}; COMMIT;"
+            )
+            return
+        if app_id != APPLICATION_ID:
+            raise BadInput(f"{self.path}: not a toothscan run store (SQLite application id "
+                           f"{app_id:#x})")
+        version = self.conn.execute("PRAGMA user_version").fetchone()[0]
+        if version != SCHEMA_VERSION:
+            raise BadInput(f"{self.path}: run store schema version {version} is not supported "
+                           f"(expected {SCHEMA_VERSION})")
+        self.conn.execute("SELECT count(*) FROM runs").fetchone()
+
+    def query(self, sql: str, args: tuple = ()) -> list[tuple]:
+        """All rows of one statement."""
+        with self.lock, self.errors():
+            return self.conn.execute(sql, args).fetchall()
+
+    def close(self) -> None:
+        with self.lock:
+            self.conn.close()
+
+
+_PACKED = ("point", "normal", "probe_centre", "face", "profile")
+_VECTORS = ("point", "normal", "probe_centre")
+
+
+def _pack(values: list[float]) -> str:
+    return base64.b64encode(struct.pack(f"<{len(values)}d", *values)).decode("ascii")
+
+
+def _unpack(text: str) -> list[float]:
+    data = base64.b64decode(text)
+    return list(struct.unpack(f"<{len(data) // 8}d", data))
+
+
+def pack_plan(plan: dict[str, Any]) -> str:
+    """The plan as stored in ``runs.plan``: plan JSON whose target arrays are packed as
+    base64 little-endian float64 (bit-exact; JSON float text of a 17 x 31 plan costs ~5 ms,
+    which is most of what the store adds to a delay-free scan)."""
+    lines = []
+    for line in plan["lines"]:
+        packed = {k: v for k, v in line.items() if k != "targets"}
+        targets = line["targets"]
+        packed["packed_targets"] = {
+            key: _pack([float(x) for t in targets for x in
+                        (t[key] if key in _VECTORS else (t[key],))]) for key in _PACKED}
+        packed["n_targets"] = len(targets)
+        lines.append(packed)
+    return json.dumps({**plan, "lines": lines}, separators=(",", ":"))
+
+
+def unpack_plan(text: str) -> dict[str, Any]:
+    """The plan dict (docs/plan-format.md) from ``runs.plan`` (packed or plain JSON)."""
+    plan = json.loads(text)
+    for line in plan["lines"]:
+        packed = line.pop("packed_targets", None)
+        if packed is None:
+            continue
+        n = line.pop("n_targets")
+        cols = {key: _unpack(packed[key]) for key in _PACKED}
+        vec = {key: [cols[key][3 * k:3 * k + 3] for k in range(n)] for key in _VECTORS}
+        line["targets"] = [
+            {"point": p, "normal": nv, "probe_centre": c, "face": f, "profile": q}
+            for p, nv, c, f, q in zip(vec["point"], vec["normal"], vec["probe_centre"],
+                                      cols["face"], cols["profile"], strict=True)]
+    return plan

@@ -1,0 +1,243 @@
+"""The store's writer: the document-stream subscriber that records runs (docs/run-store.md).
+
+It commits at ``start``, at every ``line_end`` (the checkpoint) and at ``stop``, so a crash
+of the process loses at most the line in flight; every attempt's samples are kept, and
+``attempts.status`` marks the committed attempt of each line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from itertools import repeat
+from typing import TYPE_CHECKING, Any
+
+from toothscan.acquisition.documents import DocumentRouter, samples_arrays
+from toothscan.acquisition.store.schema import Database, pack_plan
+
+if TYPE_CHECKING:
+    import numpy as np
+
+
+@dataclass
+class StoredLine:
+    """A line of a run as the store records it: its place and the normals of its targets
+    (unit, out of the material; None when the run does not know them)."""
+
+    line_id: int
+    tooth: int
+    flank: str
+    n_targets: int
+    normals: np.ndarray | None = None
+
+
+@dataclass
+class _Open:
+    """The attempt currently receiving samples."""
+
+    line_id: int
+    attempt: int
+    count: int = 0
+
+
+class StoreWriter(DocumentRouter):
+    """Records the documents it is called with into ``db``; see :class:`DocumentRouter`."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+        self._keys: dict[str, int] = {}
+        self._ord: dict[int, int] = {}
+        self._session: dict[int, int] = {}
+        self._open: dict[int, _Open] = {}
+        self._deferred = False
+
+    def __call__(self, name: str, doc: dict[str, Any]) -> None:
+        with self.db.lock:
+            self._begin()
+            super().__call__(name, doc)
+
+    def close(self) -> None:
+        """Commit what was received (an attempt in flight becomes 'interrupted')."""
+        with self.db.lock:
+            for run in list(self._open):
+                self._close_open(run)
+            if self.db.conn.in_transaction:
+                self.db.conn.commit()
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        """Write everything inside one transaction (for import): all or nothing."""
+        with self.db.lock:
+            self._deferred = True
+            try:
+                self._begin()
+                yield
+            except BaseException:
+                self.db.conn.rollback()
+                raise
+            else:
+                self.db.conn.commit()
+            finally:
+                self._deferred = False
+
+    def declare_lines(self, run_id: str, lines: list[StoredLine]) -> None:
+        """Record the lines of a run that has no plan (an imported CSV)."""
+        with self.db.lock:
+            self._begin()
+            self._declare(self._key(run_id), lines)
+            self._commit()
+
+    # ---- transactions and keys -----------------------------------------------------------
+
+    def _begin(self) -> None:
+        if not self.db.conn.in_transaction:
+            self.db.conn.execute("BEGIN")
+
+    def _commit(self) -> None:
+        if not self._deferred:
+            self.db.conn.commit()
+
+    def _sql(self, sql: str, args: tuple = ()) -> Any:
+        return self.db.conn.execute(sql, args)
+
+    def _next_ord(self, run: int) -> int:
+        self._ord[run] += 1
+        return self._ord[run]
+
+    def _key(self, run_id: str) -> int:
+        if run_id not in self._keys:
+            raise ValueError(f"run {run_id} has no start document in this stream")
+        return self._keys[run_id]
+
+    # ---- the documents -------------------------------------------------------------------
+
+    def on_start(self, doc: dict[str, Any]) -> None:
+        row = self._sql("SELECT id, status FROM runs WHERE run_id=?", (doc["run_id"],)).fetchone()
+        if row is None:
+            run, session = self._new_run(doc), 1
+        else:
+            run, session = self._resumed_run(doc["run_id"], *row)
+        self._keys[doc["run_id"]] = run
+        self._session[run] = session
+        self._sql("INSERT INTO sessions (run, session, ord, started, instrument, host, pid)"
+                  " VALUES (?,?,?,?,?,?,?)",
+                  (run, session, self._next_ord(run), doc["time"], json.dumps(doc["instrument"]),
+                   socket.gethostname(), os.getpid()))
+        self._commit()
+
+    def _new_run(self, doc: dict[str, Any]) -> int:
+        plan = doc["plan"]
+        run = self._sql(
+            "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius, operator,"
+            " part, status) VALUES (?,?,?,?,?,?,?, 'running')",
+            (doc["run_id"], doc["time"], None if plan is None else pack_plan(plan),
+             doc["design_hash"], doc["probe_radius"], doc["operator"], json.dumps(doc["part"])),
+        ).lastrowid
+        if plan is not None:
+            self._declare(run, plan_lines(plan))
+        self._ord[run] = 0
+        return run
+
+    def _resumed_run(self, run_id: str, run: int, status: str) -> tuple[int, int]:
+        if status == "success":
+            raise ValueError(f"run {run_id} is complete: it cannot be resumed")
+        session = self._sql("SELECT max(session) FROM sessions WHERE run=?",
+                            (run,)).fetchone()[0] + 1
+        self._ord[run] = max(
+            self._sql(f"SELECT coalesce(max({col}), 0) FROM {table} WHERE run=?",
+                      (run,)).fetchone()[0]
+            for table, col in (("sessions", "ord"), ("sessions", "stop_ord"),
+                               ("attempts", "ord"), ("faults", "ord")))
+        self._sql("UPDATE runs SET status='running', reason='' WHERE id=?", (run,))
+        return run, session
+
+    def _declare(self, run: int, lines: list[StoredLine]) -> None:
+        self.db.conn.executemany(
+            "INSERT INTO lines VALUES (?,?,?,?,?,?)",
+            [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets)
+             for pos, li in enumerate(lines)])
+        import numpy as np
+
+        for li in lines:
+            if li.normals is not None:
+                self.db.conn.executemany(
+                    "INSERT INTO targets VALUES (?,?,?,?,?,?)",
+                    zip(repeat(run), repeat(li.line_id), range(len(li.normals)),
+                        *np.asarray(li.normals, dtype=float).T.tolist(), strict=False))
+
+    def on_line_start(self, doc: dict[str, Any]) -> None:
+        run = self._key(doc["run_id"])
+        self._close_open(run)
+        self._sql("INSERT INTO attempts (run, line_id, attempt, ord, session, started, status)"
+                  " VALUES (?,?,?,?,?,?, 'open')",
+                  (run, doc["line_id"], doc["attempt"], self._next_ord(run), self._session[run],
+                   doc["time"]))
+        self._open[run] = _Open(doc["line_id"], doc["attempt"])
+
+    def _current(self, doc: dict[str, Any]) -> tuple[int, _Open]:
+        run = self._key(doc["run_id"])
+        cur = self._open.get(run)
+        if cur is None or (cur.line_id, cur.attempt) != (doc["line_id"], doc["attempt"]):
+            raise ValueError(f"{doc['run_id']}: line {doc['line_id']} attempt {doc['attempt']}"
+                             " was not started")
+        return run, cur
+
+    def on_samples(self, doc: dict[str, Any]) -> None:
+        run, cur = self._current(doc)
+        seq, index, xyz = samples_arrays(doc)
+        self.db.conn.executemany(
+            "INSERT INTO samples VALUES (?,?,?,?,?,?,?,?)",
+            zip(repeat(run), repeat(cur.line_id), repeat(cur.attempt), index.tolist(),
+                seq.tolist(), *xyz.T.tolist(), strict=False))
+        cur.count += len(seq)
+
+    def on_line_end(self, doc: dict[str, Any]) -> None:
+        run, cur = self._current(doc)
+        if doc["n_samples"] != cur.count:
+            raise ValueError(f"{doc['run_id']}: line {cur.line_id} attempt {cur.attempt} ends "
+                             f"with n_samples={doc['n_samples']} but {cur.count} were received")
+        self._sql("UPDATE attempts SET status='superseded' WHERE run=? AND line_id=?"
+                  " AND status='committed'", (run, cur.line_id))
+        self._sql("UPDATE attempts SET status='committed', ended=?, n_samples=? WHERE run=? AND "
+                  "line_id=? AND attempt=?", (doc["time"], cur.count, run, cur.line_id,
+                                               cur.attempt))
+        del self._open[run]
+        self._commit()
+
+    def on_fault(self, doc: dict[str, Any]) -> None:
+        run = self._key(doc["run_id"])
+        self._sql("INSERT INTO faults VALUES (?,?,?,?,?,?,?,?)",
+                  (run, self._next_ord(run), doc["line_id"], doc["kind"], doc["command"],
+                   doc["detail"], doc["action"], doc["time"]))
+
+    def on_stop(self, doc: dict[str, Any]) -> None:
+        run = self._key(doc["run_id"])
+        self._close_open(run)
+        self._sql("UPDATE sessions SET stop_ord=?, stopped=?, exit_status=?, reason=?,"
+                  " n_lines=?, n_samples=? WHERE run=? AND session=?",
+                  (self._next_ord(run), doc["time"], doc["exit_status"], doc["reason"],
+                   doc["n_lines"], doc["n_samples"], run, self._session[run]))
+        self._sql("UPDATE runs SET status=?, reason=? WHERE id=?",
+                  (doc["exit_status"], doc["reason"], run))
+        self._commit()
+
+    def _close_open(self, run: int) -> None:
+        cur = self._open.pop(run, None)
+        if cur is not None:
+            self._sql("UPDATE attempts SET status='interrupted', n_samples=? WHERE run=? AND "
+                      "line_id=? AND attempt=?", (cur.count, run, cur.line_id, cur.attempt))
+
+
+def plan_lines(plan: dict[str, Any]) -> list[StoredLine]:
+    """The lines of a plan dict, with the nominal normals of their targets."""
+    import numpy as np
+
+    return [
+        StoredLine(line["id"], line.get("tooth", 0), line.get("flank") or plan["flank"],
+                   len(line["targets"]), np.array([t["normal"] for t in line["targets"]]))
+        for line in plan["lines"]
+    ]
