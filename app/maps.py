@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toothscan.geometry.files import write_text
 from toothscan.reconstruct.pipeline import UM, Result
 from toothscan.svg import (
     MARGIN,
@@ -31,11 +32,11 @@ def result_maps(result: Result, out: Path) -> dict[str, Path]:
     """deviation.svg (deviation, form terms, residual), segmentation.svg and errors.svg (with
     validation lines) in ``out``; returns name -> path."""
     files = {"deviation_map": out / "deviation.svg", "segmentation_map": out / "segmentation.svg"}
-    files["deviation_map"].write_text(deviation_map(result))
-    files["segmentation_map"].write_text(segmentation_map(result))
+    write_text(files["deviation_map"], deviation_map(result), "deviation map")
+    write_text(files["segmentation_map"], segmentation_map(result), "segmentation map")
     if result.validation:
         files["errors_map"] = out / "errors.svg"
-        files["errors_map"].write_text(errors_chart(result))
+        write_text(files["errors_map"], errors_chart(result), "errors chart")
     return files
 
 

@@ -12,6 +12,7 @@ import numpy as np  # noqa: E402
 
 from toothscan.geometry.blank import AxialMap, axial_coordinates  # noqa: E402
 from toothscan.geometry.design import Design  # noqa: E402
+from toothscan.geometry.files import atomic_path  # noqa: E402
 from toothscan.geometry.flank import nominal_flank  # noqa: E402
 from toothscan.geometry.plan import ScanPlan  # noqa: E402
 from toothscan.geometry.planning import ContactAngleField  # noqa: E402
@@ -65,5 +66,8 @@ def plot_plan(plan: ScanPlan, design: Design, path: str | Path) -> None:
     bx.set_xlim(-1.1, 1.1)
     bx.set_ylim(-1.1, 1.1)
     bx.set_aspect("equal")
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        with atomic_path(path, "plan picture") as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
+    finally:
+        plt.close(fig)

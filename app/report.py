@@ -15,6 +15,7 @@ import html
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from toothscan.geometry.files import output_dir, write_text
 from toothscan.geometry.plan import ScanPlan
 
 if TYPE_CHECKING:
@@ -81,7 +82,7 @@ def write_report(result: Result, out_dir: str | Path, *, built: Rebuilt | None =
     from toothscan.maps import result_maps
     from toothscan.reconstruct.outputs import write_json, write_outputs
 
-    out = Path(out_dir)
+    out = output_dir(out_dir)
     files = write_outputs(result, out, step=step)
     files.update(result_maps(result, out))
     plan = None
@@ -97,7 +98,7 @@ def write_report(result: Result, out_dir: str | Path, *, built: Rebuilt | None =
         files["run"] = out / "run.json"
         write_json(files["run"], {k: v for k, v in info.items() if k != "plan"})
     files["report"] = out / "report.html"
-    files["report"].write_text(_html(result, built, source, plan, files))
+    write_text(files["report"], _html(result, built, source, plan, files), "report")
     return files
 
 

@@ -16,11 +16,15 @@ from pathlib import Path
 from typing import Any
 
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import MAX_DESIGN_BYTES, read_input
 
 MEMBERS = ("gear", "pinion")
 SIDES = ("concave", "convex")
 HANDS = ("right", "left")
 METHODS = ("formate", "generated")
+MAX_TEETH = 1000
+SHAFT_ANGLE_DEG = (10.0, 170.0)
+"""Shaft angles a hypoid or bevel pair may have, degrees (open interval)."""
 
 
 @dataclass(frozen=True)
@@ -153,6 +157,13 @@ _SETTINGS_KEYS: list[tuple[str, str, str, tuple[float, float] | None, bool]] = [
 _ROLL_KEYS = ("ratio_of_roll_cradle_per_work", "ratio_of_roll_work_per_cradle")
 
 
+def _finite(value: float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        return False
+
+
 class _Reader:
     """Typed look-ups into the raw TOML with error messages naming the key."""
 
@@ -160,7 +171,9 @@ class _Reader:
         self.source = source
 
     def fail(self, key: str, value: Any, expected: str) -> BadInput:
-        return BadInput(f"{self.source}: {key} = {value!r}: expected {expected}")
+        text = repr(value)
+        text = text if len(text) <= 60 else text[:57] + "..."
+        return BadInput(f"{self.source}: {key} = {text}: expected {expected}")
 
     def table(self, data: dict[str, Any], key: str, prefix: str = "") -> dict[str, Any]:
         full = f"{prefix}{key}"
@@ -187,7 +200,7 @@ class _Reader:
         value = data[key]
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(full, value, "a number")
-        if not math.isfinite(value):
+        if not _finite(value):
             raise self.fail(full, value, "a finite number")
         if bounds is not None:
             lo, hi = bounds
@@ -197,13 +210,13 @@ class _Reader:
                 raise self.fail(full, value, f"a number between {lo:g} and {hi:g}")
         return float(value)
 
-    def integer(self, data: dict[str, Any], key: str, prefix: str, lo: int) -> int:
+    def integer(self, data: dict[str, Any], key: str, prefix: str, lo: int, hi: int) -> int:
         full = f"{prefix}{key}"
         if key not in data:
             raise BadInput(f"{self.source}: missing key {full}")
         value = data[key]
-        if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-            raise self.fail(full, value, f"an integer >= {lo}")
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            raise self.fail(full, value, f"an integer {lo}..{hi}")
         return value
 
     def choice(self, data: dict[str, Any], key: str, prefix: str, options: tuple[str, ...]) -> str:
@@ -218,7 +231,7 @@ class _Reader:
 
 def _parse_blank(r: _Reader, data: dict[str, Any], name: str) -> Blank:
     p = f"{name}."
-    teeth = r.integer(data, "teeth", p, 1)
+    teeth = r.integer(data, "teeth", p, 1, MAX_TEETH)
     hand = r.choice(data, "hand", p, HANDS)
     method = r.choice(data, "method", p, METHODS)
     values: dict[str, float] = {}
@@ -317,7 +330,7 @@ def parse_design(data: dict[str, Any], source: str = "design") -> Design:
     _check_keys(data, source)
     r = _Reader(source)
     pair = r.table(data, "pair")
-    shaft = math.radians(r.number(pair, "shaft_angle_deg", "pair.", (0.0, 180.0)))
+    shaft = math.radians(r.number(pair, "shaft_angle_deg", "pair.", SHAFT_ANGLE_DEG))
     offset = r.number(pair, "offset_mm", "pair.")
     members = {}
     for name in MEMBERS:
@@ -336,6 +349,9 @@ def parse_design(data: dict[str, Any], source: str = "design") -> Design:
     if members["gear"].concave is None and members["gear"].convex is None:
         raise BadInput(f"{source}: missing table [gear.concave] or [gear.convex]")
     gear, pinion = members["gear"].blank, members["pinion"].blank
+    if abs(offset) >= 0.5 * gear.outer_pitch_diameter:
+        raise r.fail("pair.offset_mm", offset, f"less in size than the gear's outer pitch "
+                     f"radius {0.5 * gear.outer_pitch_diameter:g} mm")
     if offset == 0.0:
         total = gear.pitch_angle + pinion.pitch_angle
         if abs(total - shaft) > math.radians(0.05):
@@ -356,18 +372,17 @@ def parse_design(data: dict[str, Any], source: str = "design") -> Design:
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
+    """The data of a TOML file (at most MAX_DESIGN_BYTES); BadInput naming the file."""
     path = Path(path)
+    raw = read_input(path, "design file (TOML)", MAX_DESIGN_BYTES)
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise BadInput(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise BadInput(f"{path}: is a directory, expected a TOML file") from None
+        return tomllib.loads(raw.decode("utf-8-sig"))
+    except UnicodeDecodeError:
+        raise BadInput(f"{path}: not a UTF-8 text file") from None
     except tomllib.TOMLDecodeError as exc:
         raise BadInput(f"{path}: not valid TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise BadInput(f"{path}: not a text file") from None
+    except RecursionError:
+        raise BadInput(f"{path}: TOML nested too deeply") from None
 
 
 def load_design(path: str | Path) -> Design:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from toothscan.geometry.design import Design
+from toothscan.geometry.errors import BadInput
 from toothscan.geometry.machine import rot_z
 from toothscan.geometry.plan import GearPair
 
@@ -112,4 +113,7 @@ def contact_angle(points: np.ndarray, normals: np.ndarray,
 def contact_ratio(psi: np.ndarray, gear_teeth: int) -> float:
     """Spread of the contact angle over the flank divided by the angular pitch."""
     finite = psi[np.isfinite(psi)]
+    if finite.size < 2:
+        raise BadInput("no point of the gear flank meshes with the pinion: check "
+                       "pair.shaft_angle_deg, pair.offset_mm and the cone angles")
     return float((finite.max() - finite.min()) / (2 * np.pi / gear_teeth))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,9 +18,23 @@ from typing import Any
 import numpy as np
 
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import read_input, write_text
 
 PLAN_VERSION = 1
 ROLES = ("measure", "validation")
+KINDS = ("contact-lines", "grid")
+MAX_LINE_ID = (1 << 32) - 1
+"""Line ids are 0 .. 2**32 - 1 (the range both instrument protocols carry)."""
+MAX_LINE_TARGETS = 65536
+"""Targets per line at most (the serial protocol's limit; the Modbus map takes 2048)."""
+MAX_PLAN_TARGETS = 10_000_000
+"""Targets per plan at most."""
+MAX_TEETH = 1000
+MAX_PROBE_RADIUS = 100.0
+"""mm."""
+MAX_COORD_MM = 2000.0
+"""Largest |coordinate| of a target, mm (inside the ±2147 mm that int32 nm reach)."""
+_HASH = re.compile(r"[0-9a-f]{0,64}")
 
 
 @dataclass
@@ -122,7 +137,8 @@ class ScanPlan:
         return json.dumps(self.to_dict(), indent=1)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json())
+        """Write the plan JSON atomically (complete or not at all)."""
+        write_text(path, self.to_json(), "plan")
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "plan") -> ScanPlan:
@@ -131,15 +147,19 @@ class ScanPlan:
     @classmethod
     def load(cls, path: str | Path) -> ScanPlan:
         path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise BadInput(f"{path}: no such plan file") from None
-        except json.JSONDecodeError as exc:
-            raise BadInput(f"{path}: not JSON: {exc.msg} at line {exc.lineno}") from None
-        except UnicodeDecodeError:
-            raise BadInput(f"{path}: not a text file") from None
-        return _parse_plan(data, str(path))
+        return _parse_plan(parse_json(read_input(path, "plan file"), str(path)), str(path))
+
+
+def parse_json(raw: bytes, where: str) -> Any:
+    """JSON text (UTF-8, an optional BOM) as Python data; BadInput naming ``where``."""
+    try:
+        return json.loads(raw.decode("utf-8-sig"))
+    except UnicodeDecodeError:
+        raise BadInput(f"{where}: not a UTF-8 text file") from None
+    except json.JSONDecodeError as exc:
+        raise BadInput(f"{where}: not JSON: {exc.msg} at line {exc.lineno}") from None
+    except RecursionError:
+        raise BadInput(f"{where}: JSON nested too deeply") from None
 
 
 def _vec(v: np.ndarray) -> list[float]:
@@ -154,51 +174,109 @@ def _get(obj: Any, key: str, where: str) -> Any:
     return obj[key]
 
 
+def _finite(value: Any) -> bool:
+    """A finite int or float (not a bool; an int too large for a float is not finite)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 def _number(obj: Any, key: str, where: str, positive: bool = False) -> float:
     value = _get(obj, key, where)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise BadInput(f"{where}.{key} = {value!r}: expected a finite number")
+    if not _finite(value):
+        raise BadInput(f"{where}.{key} = {_short(value)}: expected a finite number")
     if positive and value <= 0:
         raise BadInput(f"{where}.{key} = {value!r}: expected a number > 0")
     return float(value)
 
 
-def _vector(obj: Any, key: str, where: str, unit: bool = False) -> np.ndarray:
+def _vector(obj: Any, key: str, where: str, unit: bool = False,
+            reach: bool = False) -> np.ndarray:
     value = _get(obj, key, where)
     if (
         not isinstance(value, list)
         or len(value) != 3
-        or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in value)
-        or not all(math.isfinite(x) for x in value)
+        or not all(_finite(x) for x in value)
     ):
-        raise BadInput(f"{where}.{key} = {value!r}: expected 3 finite numbers")
+        raise BadInput(f"{where}.{key} = {_short(value)}: expected 3 finite numbers")
     vec = np.array(value, dtype=float)
+    if reach and np.abs(vec).max() > MAX_COORD_MM:
+        raise BadInput(f"{where}.{key} = {_short(value)}: outside ±{MAX_COORD_MM:g} mm")
     if unit and abs(np.linalg.norm(vec) - 1.0) > 1e-6:
         raise BadInput(f"{where}.{key} = {value!r}: expected a unit vector")
     return vec
+
+
+def _integer(obj: Any, key: str, where: str, lo: int, hi: int, default: Any = None) -> int:
+    value = obj.get(key, default) if isinstance(obj, dict) and default is not None else \
+        _get(obj, key, where)
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise BadInput(f"{where}.{key} = {_short(value)}: expected an integer {lo}..{hi}")
+    return value
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _parse_plan(data: Any, where: str) -> ScanPlan:
     version = _get(data, "version", where)
     if version != PLAN_VERSION:
         raise BadInput(
-            f"{where}: plan version {version!r} is not supported (expected {PLAN_VERSION})")
+            f"{where}: plan version {_short(version)} is not supported (expected {PLAN_VERSION})")
     member = _get(data, "member", where)
     if member not in ("gear", "pinion"):
-        raise BadInput(f"{where}.member = {member!r}: expected 'gear' or 'pinion'")
+        raise BadInput(f"{where}.member = {_short(member)}: expected 'gear' or 'pinion'")
     flank = _get(data, "flank", where)
     if flank not in ("concave", "convex", "both"):
-        raise BadInput(f"{where}.flank = {flank!r}: expected 'concave', 'convex' or 'both'")
+        raise BadInput(f"{where}.flank = {_short(flank)}: expected 'concave', 'convex' or "
+                       "'both'")
     radius = _number(data, "probe_radius", where, positive=True)
-    gp = _get(data, "gear_pair", where)
-    gwhere = f"{where}.gear_pair"
-    teeth = {}
-    for key in ("gear_teeth", "pinion_teeth"):
-        n = _get(gp, key, gwhere)
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise BadInput(f"{gwhere}.{key} = {n!r}: expected a positive integer")
-        teeth[key] = n
-    pair = GearPair(
+    if radius > MAX_PROBE_RADIUS:
+        raise BadInput(f"{where}.probe_radius = {radius!r}: expected at most "
+                       f"{MAX_PROBE_RADIUS:g} mm")
+    pair = _parse_pair(_get(data, "gear_pair", where), f"{where}.gear_pair")
+    n_teeth = pair.gear_teeth if member == "gear" else pair.pinion_teeth
+    raw_lines = _get(data, "lines", where)
+    if not isinstance(raw_lines, list) or not raw_lines:
+        raise BadInput(f"{where}.lines: expected a non-empty list of lines")
+    total = sum(len(raw["targets"]) for raw in raw_lines
+                if isinstance(raw, dict) and isinstance(raw.get("targets"), list))
+    if total > MAX_PLAN_TARGETS:
+        raise BadInput(f"{where}: {total} targets, more than the {MAX_PLAN_TARGETS} a plan "
+                       "may have")
+    lines = []
+    seen_ids: set[int] = set()
+    for k, raw in enumerate(raw_lines):
+        line = _parse_line(raw, f"{where}.lines[{k}]", flank, radius, n_teeth)
+        if line.id in seen_ids:
+            raise BadInput(f"{where}.lines[{k}].id = {line.id}: duplicated line id")
+        seen_ids.add(line.id)
+        lines.append(line)
+    kind = data.get("kind", "contact-lines")
+    if kind not in KINDS:
+        raise BadInput(f"{where}.kind = {_short(kind)}: expected one of {', '.join(KINDS)}")
+    design_hash = data.get("design_hash", "")
+    if not isinstance(design_hash, str) or not _HASH.fullmatch(design_hash):
+        raise BadInput(f"{where}.design_hash = {_short(design_hash)}: expected '' or a sha256 "
+                       "in hex")
+    teeth = data.get("teeth", [0])
+    if (not isinstance(teeth, list) or not teeth or not all(
+            isinstance(t, int) and not isinstance(t, bool) and 0 <= t < n_teeth for t in teeth)):
+        raise BadInput(f"{where}.teeth = {_short(teeth)}: expected a list of tooth numbers "
+                       f"0..{n_teeth - 1}")
+    return ScanPlan(member=member, flank=flank, probe_radius=radius, gear_pair=pair,
+                    lines=lines, kind=kind, design_hash=design_hash, teeth=list(teeth))
+
+
+def _parse_pair(gp: Any, gwhere: str) -> GearPair:
+    teeth = {key: _integer(gp, key, gwhere, 1, MAX_TEETH)
+             for key in ("gear_teeth", "pinion_teeth")}
+    return GearPair(
         gear_teeth=teeth["gear_teeth"],
         pinion_teeth=teeth["pinion_teeth"],
         gear_axis=_vector(gp, "gear_axis", gwhere, unit=True),
@@ -206,74 +284,47 @@ def _parse_plan(data: Any, where: str) -> ScanPlan:
         pinion_axis=_vector(gp, "pinion_axis", gwhere, unit=True),
         pinion_speed_ratio=_number(gp, "pinion_speed_ratio", gwhere),
     )
-    raw_lines = _get(data, "lines", where)
-    if not isinstance(raw_lines, list) or not raw_lines:
-        raise BadInput(f"{where}.lines: expected a non-empty list of lines")
-    lines = []
-    seen_ids = set()
-    for k, raw in enumerate(raw_lines):
-        lwhere = f"{where}.lines[{k}]"
-        line_id = _get(raw, "id", lwhere)
-        if isinstance(line_id, bool) or not isinstance(line_id, int):
-            raise BadInput(f"{lwhere}.id = {line_id!r}: expected an integer")
-        if line_id in seen_ids:
-            raise BadInput(f"{lwhere}.id = {line_id}: duplicated line id")
-        seen_ids.add(line_id)
-        psi = raw.get("psi") if isinstance(raw, dict) else None
-        if psi is not None:
-            psi = _number(raw, "psi", lwhere)
-        targets = _get(raw, "targets", lwhere)
-        if not isinstance(targets, list) or not targets:
-            raise BadInput(f"{lwhere}.targets: expected a non-empty list")
-        cols: dict[str, list] = {"point": [], "normal": [], "probe_centre": [], "face": [],
-                                 "profile": []}
-        for j, target in enumerate(targets):
-            twhere = f"{lwhere}.targets[{j}]"
-            cols["point"].append(_vector(target, "point", twhere))
-            cols["normal"].append(_vector(target, "normal", twhere, unit=True))
-            cols["probe_centre"].append(_vector(target, "probe_centre", twhere))
-            for key in ("face", "profile"):
-                value = _number(target, key, twhere)
-                if not -1.5 <= value <= 1.5:
-                    raise BadInput(f"{twhere}.{key} = {value!r}: expected a value in [-1, 1]")
-                cols[key].append(value)
-        points = np.array(cols["point"])
-        normals = np.array(cols["normal"])
-        centres = np.array(cols["probe_centre"])
-        offset = np.linalg.norm(centres - points, axis=1)
-        bad = np.flatnonzero(np.abs(offset - radius) > 1e-6 * max(1.0, radius))
-        if bad.size:
-            j = int(bad[0])
-            raise BadInput(
-                f"{lwhere}.targets[{j}].probe_centre lies {offset[j]:.6f} mm from its point: "
-                f"expected the probe radius {radius} mm"
-            )
-        tooth = raw.get("tooth", 0)
-        line_flank = raw.get("flank", flank)
-        role = raw.get("role", "measure")
-        if role not in ROLES:
-            raise BadInput(f"{lwhere}.role = {role!r}: expected 'measure' or 'validation'")
-        lines.append(
-            ScanLine(
-                id=line_id,
-                points=points,
-                normals=normals,
-                probe_centres=centres,
-                face=np.array(cols["face"]),
-                profile=np.array(cols["profile"]),
-                psi=psi,
-                tooth=int(tooth),
-                flank=str(line_flank),
-                role=role,
-            )
+
+
+def _parse_line(raw: Any, lwhere: str, flank: str, radius: float, n_teeth: int) -> ScanLine:
+    line_id = _integer(raw, "id", lwhere, 0, MAX_LINE_ID)
+    psi = raw.get("psi")
+    if psi is not None:
+        psi = _number(raw, "psi", lwhere)
+    targets = _get(raw, "targets", lwhere)
+    if not isinstance(targets, list) or not targets or len(targets) > MAX_LINE_TARGETS:
+        raise BadInput(f"{lwhere}.targets: expected a list of 1..{MAX_LINE_TARGETS} targets")
+    cols: dict[str, list] = {"point": [], "normal": [], "probe_centre": [], "face": [],
+                             "profile": []}
+    for j, target in enumerate(targets):
+        twhere = f"{lwhere}.targets[{j}]"
+        for key in ("point", "probe_centre"):
+            cols[key].append(_vector(target, key, twhere, reach=True))
+        cols["normal"].append(_vector(target, "normal", twhere, unit=True))
+        for key in ("face", "profile"):
+            value = _number(target, key, twhere)
+            if not -1.5 <= value <= 1.5:
+                raise BadInput(f"{twhere}.{key} = {value!r}: expected a value in [-1, 1]")
+            cols[key].append(value)
+    points = np.array(cols["point"])
+    centres = np.array(cols["probe_centre"])
+    offset = np.linalg.norm(centres - points, axis=1)
+    bad = np.flatnonzero(np.abs(offset - radius) > 1e-6 * max(1.0, radius))
+    if bad.size:
+        j = int(bad[0])
+        raise BadInput(
+            f"{lwhere}.targets[{j}].probe_centre lies {offset[j]:.6f} mm from its point: "
+            f"expected the probe radius {radius} mm"
         )
-    return ScanPlan(
-        member=member,
-        flank=flank,
-        probe_radius=radius,
-        gear_pair=pair,
-        lines=lines,
-        kind=str(data.get("kind", "contact-lines")),
-        design_hash=str(data.get("design_hash", "")),
-        teeth=[int(t) for t in data.get("teeth", [0])],
-    )
+    tooth = _integer(raw, "tooth", lwhere, 0, n_teeth - 1, default=0)
+    line_flank = raw.get("flank", flank)
+    if line_flank not in ("concave", "convex"):
+        raise BadInput(f"{lwhere}.flank = {_short(line_flank)}: expected 'concave' or 'convex'"
+                       + (" (the plan is of both flanks)" if "flank" not in raw else ""))
+    role = raw.get("role", "measure")
+    if role not in ROLES:
+        raise BadInput(f"{lwhere}.role = {_short(role)}: expected 'measure' or 'validation'")
+    return ScanLine(id=line_id, points=points, normals=np.array(cols["normal"]),
+                    probe_centres=centres, face=np.array(cols["face"]),
+                    profile=np.array(cols["profile"]), psi=psi, tooth=tooth,
+                    flank=line_flank, role=role)

@@ -19,7 +19,13 @@ from toothscan.geometry.errors import BadInput
 from toothscan.geometry.flank import NominalFlank, nominal_flank
 from toothscan.geometry.kinematics import contact_angle, contact_ratio, gear_pair
 from toothscan.geometry.machine import rot_z
-from toothscan.geometry.plan import ScanLine, ScanPlan
+from toothscan.geometry.plan import (
+    MAX_LINE_TARGETS,
+    MAX_PLAN_TARGETS,
+    MAX_PROBE_RADIUS,
+    ScanLine,
+    ScanPlan,
+)
 
 LINE_SPACING = 1.0 / 16.0  # of the angular pitch
 _DENSE = 121
@@ -35,8 +41,15 @@ def _sides(flank: str) -> list[str]:
 
 def _check_counts(**counts: int) -> None:
     for name, value in counts.items():
-        if value < 2:
-            raise BadInput(f"--{name} = {value}: expected at least 2")
+        if not 2 <= value <= MAX_LINE_TARGETS:
+            raise BadInput(f"--{name} = {value}: expected 2..{MAX_LINE_TARGETS}")
+
+
+def _check_size(n_targets: int) -> None:
+    """A plan of more than MAX_PLAN_TARGETS targets is refused before it is computed."""
+    if n_targets > MAX_PLAN_TARGETS:
+        raise BadInput(f"a plan of {n_targets} targets: more than the {MAX_PLAN_TARGETS} a "
+                       "plan may have (fewer --lines, --points, --rows, --cols or --teeth)")
 
 
 def _margins(face_margin: float, profile_margin: float) -> tuple[float, float]:
@@ -238,8 +251,9 @@ def _teeth(teeth: Sequence[int], n: int) -> list[int]:
 
 
 def _check_radius(radius: float) -> None:
-    if not np.isfinite(radius) or radius <= 0:
-        raise BadInput(f"--probe-radius = {radius}: expected a number > 0 (mm)")
+    if not np.isfinite(radius) or not 0 < radius <= MAX_PROBE_RADIUS:
+        raise BadInput(f"--probe-radius = {radius}: expected a number > 0 and at most "
+                       f"{MAX_PROBE_RADIUS:g} (mm)")
 
 
 def contact_line_plan(design: Design, flank: str = "convex", lines: int = 17, points: int = 31,
@@ -259,6 +273,7 @@ def contact_line_plan(design: Design, flank: str = "convex", lines: int = 17, po
     fl_lim, pr_lim = _margins(face_margin, profile_margin)
     pair = gear_pair(design)
     tooth_list = _teeth(teeth, design.gear.blank.teeth)
+    _check_size((lines + validation) * points * len(tooth_list) * len(_sides(flank)))
     out: list[ScanLine] = []
     for side in _sides(flank):
         fl = nominal_flank(design, "gear", side)
@@ -285,6 +300,7 @@ def grid_plan(design: Design, member: str = "gear", flank: str = "convex", rows:
     _check_radius(probe_radius)
     fl_lim, pr_lim = _margins(face_margin, profile_margin)
     tooth_list = _teeth(teeth, design.member(member).blank.teeth)
+    _check_size(rows * cols * len(tooth_list) * len(_sides(flank)))
     face_cols = np.linspace(-fl_lim, fl_lim, cols)
     prof_rows = np.linspace(-pr_lim, pr_lim, rows)
     out: list[ScanLine] = []

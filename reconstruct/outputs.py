@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from toothscan.geometry.files import atomic_path, atomic_write, output_dir, write_text
 from toothscan.reconstruct.mesh import to_trimesh
 from toothscan.reconstruct.nurbs import NurbsSurface
 from toothscan.reconstruct.pipeline import UM, Result
@@ -32,7 +33,8 @@ def _jsonable(obj: Any) -> Any:
 
 
 def write_json(path: Path, data: Any) -> None:
-    path.write_text(json.dumps(_jsonable(data), indent=1) + "\n")
+    """Write ``data`` as JSON, atomically."""
+    write_text(path, json.dumps(_jsonable(data), indent=1) + "\n", path.name)
 
 
 def write_outputs(result: Result, out_dir: str | Path, step: bool = False) -> dict[str, Path]:
@@ -41,13 +43,13 @@ def write_outputs(result: Result, out_dir: str | Path, step: bool = False) -> di
     ``step`` also writes model.step when cadquery-ocp is importable (skipped otherwise;
     ``summary.json`` says which).
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out_dir)
     files: dict[str, Path] = {}
     files["model"] = out / "model.json"
     write_json(files["model"], result.model.to_dict())
     files["mesh"] = out / "mesh.ply"
-    to_trimesh(result.comp.points, result.comp.faces).export(files["mesh"])
+    with atomic_path(files["mesh"], "mesh") as tmp:
+        to_trimesh(result.comp.points, result.comp.faces).export(tmp, file_type="ply")
     seg = result.segmentation
     files["segmentation"] = out / "segmentation.json"
     write_json(files["segmentation"], {
@@ -76,7 +78,7 @@ def _write_deviations(result: Result, path: Path) -> None:
     scan, comp, dev = result.scan, result.comp, result.deviation
     wear_v = result.segmentation.wear_vertices(comp.faces, len(comp.points))
     line = scan.line_ids[scan.line_of_point()]
-    with path.open("w", newline="") as fh:
+    with atomic_write(path, "deviations", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["line", "index", "x", "y", "z", "nx", "ny", "nz", "face", "profile",
                     "deviation_um", "form_um", "residual_um", "wear"])
@@ -122,5 +124,6 @@ def write_step(model: NurbsSurface, path: Path) -> bool:
     face = BRepBuilderAPI_MakeFace(surface, 1e-6).Face()
     writer = STEPControl_Writer()
     writer.Transfer(face, STEPControl_AsIs)
-    writer.Write(str(path))
+    with atomic_path(path, "STEP model") as tmp:
+        writer.Write(str(tmp))
     return True

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import atomic_write
 
 REQUIRED = ("line", "index", "x", "y", "z")
 NORMALS = ("nx", "ny", "nz")
@@ -146,7 +147,7 @@ def write_points_csv(path: str | Path, table: PointsTable) -> int:
         if value is not None:
             columns.append(key)
             cols.append([str(v) for v in value.tolist()])
-    with Path(path).open("w", newline="", encoding="utf-8") as fh:
+    with atomic_write(path, "points CSV", newline="") as fh:
         out = csv.writer(fh, lineterminator="\n")
         out.writerow(columns)
         out.writerows(zip(*cols, strict=True))

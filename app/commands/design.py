@@ -8,6 +8,8 @@ import click
 
 from toothscan.geometry.derive import derive_design
 from toothscan.geometry.design import load_design, parse_design, read_toml, to_toml
+from toothscan.geometry.errors import naming
+from toothscan.geometry.files import check_output, write_text
 from toothscan.geometry.flank import nominal_flank
 from toothscan.geometry.planning import zone_summary
 
@@ -23,6 +25,7 @@ def design() -> None:
               help="Where to write the complete design file (TOML).")
 def derive(blank: Path, output: Path) -> None:
     """Complete BLANK.toml with first-order settings for every member with a [member.cutter]."""
+    check_output(output, "design file")
     raw = derive_design(read_toml(blank), str(blank))
     notes = [line[1:].strip() for line in _leading_comments(blank)]
     header = "\n".join([
@@ -31,13 +34,13 @@ def derive(blank: Path, output: Path) -> None:
         "Units: mm and degrees, as the key names say.",
         *([""] + [f"From {blank.name}:"] + notes if notes else []),
     ])
-    output.write_text(to_toml(raw, header))
+    write_text(output, to_toml(raw, header), "design file")
     click.echo(f"wrote {output}")
 
 
 def _leading_comments(path: Path) -> list[str]:
     lines = []
-    for line in path.read_text().splitlines():
+    for line in path.read_text(encoding="utf-8-sig", errors="replace").splitlines():
         if not line.startswith("#"):
             break
         lines.append(line)
@@ -53,10 +56,11 @@ def check(path: Path) -> None:
         for side in ("concave", "convex"):
             if getattr(d.member(member), side) is None:
                 continue
-            fl = nominal_flank(d, member, side)
+            with naming(f"{path}: {member}.{side}"):
+                fl = nominal_flank(d, member, side)
+                ratio, lines = zone_summary(d, side) if member == "gear" else (0.0, 0)
             extra = ""
             if member == "gear":
-                ratio, lines = zone_summary(d, side)
                 extra = f", contact ratio {ratio:.3f}, {lines} contact lines at 1/16 pitch"
             click.echo(f"{member}.{side}: ok ({fl.machine.blank.method}, {fl.teeth} teeth{extra})")
     parse_design(read_toml(path), str(path))

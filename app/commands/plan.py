@@ -8,23 +8,27 @@ from pathlib import Path
 import click
 
 from toothscan.geometry.design import load_design
-from toothscan.geometry.errors import BadInput
+from toothscan.geometry.errors import BadInput, naming
+from toothscan.geometry.files import check_output
 from toothscan.geometry.planning import contact_line_plan, grid_plan
 
 
-def _teeth(text: str) -> list[int]:
+def _teeth(text: str, n_teeth: int) -> list[int]:
+    """Tooth numbers ``0`` or ``0,5,10`` or ``0-3``, each in 0..n_teeth-1."""
+    out: list[int] = []
     try:
-        out: list[int] = []
         for part in text.split(","):
-            if "-" in part:
-                lo, hi = part.split("-")
-                out.extend(range(int(lo), int(hi) + 1))
-            else:
-                out.append(int(part))
-        return out
+            lo, _, hi = part.partition("-")
+            first, last = int(lo), int(hi) if hi else int(lo)
+            if not 0 <= first <= last < n_teeth:
+                raise BadInput(f"--teeth {text!r}: tooth numbers are 0..{n_teeth - 1}")
+            out.extend(range(first, last + 1))
+    except BadInput:
+        raise
     except ValueError:
         raise BadInput(
             f"--teeth {text!r}: expected tooth numbers like 0 or 0,5,10 or 0-3") from None
+    return out
 
 
 @click.command()
@@ -55,15 +59,22 @@ def plan(design_path: Path, member: str, flank: str, kind: str, n_lines: int, n_
          n_validation: int, rows: int, cols: int, probe_radius: float, teeth: str,
          face_margin: float, profile_margin: float, output: Path, plot: Path | None) -> None:
     """Plan a scan of DESIGN's flank along contact lines (the source paper's way) or on a grid."""
+    check_output(output, "plan")
+    if plot is not None:
+        check_output(plot, "plan picture")
+        if Path(plot).resolve() == Path(output).resolve():
+            raise BadInput(f"--plot {plot}: the same file as -o")
     design = load_design(design_path)
+    tooth_list = _teeth(teeth, design.member(member).blank.teeth)
     start = time.perf_counter()
-    if kind == "contact-lines":
-        scan = contact_line_plan(design, flank, n_lines, n_points, probe_radius, _teeth(teeth),
-                                 face_margin, profile_margin, member=member,
-                                 validation=n_validation)
-    else:
-        scan = grid_plan(design, member, flank, rows, cols, probe_radius, _teeth(teeth),
-                         face_margin, profile_margin)
+    with naming(f"{design_path}: {member} {flank}"):
+        if kind == "contact-lines":
+            scan = contact_line_plan(design, flank, n_lines, n_points, probe_radius, tooth_list,
+                                     face_margin, profile_margin, member=member,
+                                     validation=n_validation)
+        else:
+            scan = grid_plan(design, member, flank, rows, cols, probe_radius, tooth_list,
+                             face_margin, profile_margin)
     elapsed = time.perf_counter() - start
     scan.save(output)
     click.echo(f"plan: {scan.kind}, {scan.member} {scan.flank}, {len(scan.lines)} lines, "

@@ -67,7 +67,7 @@ def test_shipped_examples_match_their_blank_files() -> None:
          "gear.face_width_mm = -40.0: expected a number > 0"),
         (lambda r: r["gear"].__setitem__("root_angle_deg", 79.0),
          "inconsistent cone angles of the gear"),
-        (lambda r: r["gear"].__setitem__("teeth", 0), "gear.teeth = 0: expected an integer >= 1"),
+        (lambda r: r["gear"].__setitem__("teeth", 0), "gear.teeth = 0: expected an integer 1..1000"),
         (lambda r: r["gear"].__setitem__("hand", "up"), "gear.hand = 'up'"),
         (lambda r: r["pinion"].__setitem__("hand", "right"), "pinion.hand = 'right'"),
         (lambda r: r["gear"]["convex"].__setitem__("blade_angle_deg", "steep"),
