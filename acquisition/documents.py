@@ -73,7 +73,6 @@ REQUIRED: dict[str, tuple[str, ...]] = {
 }
 
 
-
 class DocumentRouter:
     """A subscriber that calls ``self.on_<name>(doc)`` for each ``(name, doc)`` it receives.
 
@@ -103,41 +102,3 @@ class DocumentRouter:
 
     def on_stop(self, doc: dict[str, Any]) -> None:
         """The session ends with its exit status."""
-
-
-def check_document(name: Any, doc: Any) -> None:
-    """Raise ValueError (one line) unless ``(name, doc)`` is a well-formed document."""
-    if name not in REQUIRED:
-        raise ValueError(f"unknown document name {name!r}")
-    if not isinstance(doc, dict):
-        raise ValueError(f"{name} document is not an object")
-    missing = [key for key in REQUIRED[name] if key not in doc]
-    if missing:
-        raise ValueError(f"{name} document lacks {', '.join(missing)}")
-    if not isinstance(doc["run_id"], str) or not doc["run_id"]:
-        raise ValueError(f"{name} document: run_id must be a non-empty string")
-    for key in ("line_id", "attempt", "n_targets", "n_samples", "tooth", "n_lines"):
-        if key in REQUIRED[name] and not _is_int(doc[key]) and not (
-            key == "line_id" and name == "fault" and doc[key] is None
-        ):
-            raise ValueError(f"{name} document: {key} = {doc[key]!r} is not an integer")
-    if name == "samples":
-        import numpy as np
-
-        try:
-            seq, index, xyz = samples_arrays(doc)
-        except (TypeError, ValueError):
-            raise ValueError("samples document: seq, index, xyz are not numeric arrays") from None
-        if not len(seq) == len(index) == len(xyz):
-            raise ValueError("samples document: seq, index and xyz differ in length")
-        if not np.isfinite(xyz).all():
-            raise ValueError("samples document: xyz holds a non-finite value")
-    if name == "stop" and doc["exit_status"] not in EXIT_STATUSES:
-        raise ValueError(f"stop document: exit_status {doc['exit_status']!r} is not one of "
-                         f"{', '.join(EXIT_STATUSES)}")
-
-
-def _is_int(value: Any) -> bool:
-    import numpy as np
-
-    return isinstance(value, int | np.integer) and not isinstance(value, bool)

@@ -7,7 +7,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from toothscan.acquisition.documents import check_document, samples_arrays, to_json
+from toothscan.acquisition.checks import check_document
+from toothscan.acquisition.documents import samples_arrays, to_json
 from toothscan.geometry.errors import BadInput
 
 

@@ -17,12 +17,12 @@ from typing import Any
 
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.files import MAX_DESIGN_BYTES, read_input
+from toothscan.geometry.limits import MAX_TEETH
 
 MEMBERS = ("gear", "pinion")
 SIDES = ("concave", "convex")
 HANDS = ("right", "left")
 METHODS = ("formate", "generated")
-MAX_TEETH = 1000
 SHAFT_ANGLE_DEG = (10.0, 170.0)
 """Shaft angles a hypoid or bevel pair may have, degrees (open interval)."""
 

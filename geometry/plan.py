@@ -19,21 +19,18 @@ import numpy as np
 
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.files import read_input, write_text
+from toothscan.geometry.limits import (
+    MAX_COORD_MM,
+    MAX_LINE_ID,
+    MAX_LINE_TARGETS,
+    MAX_PLAN_TARGETS,
+    MAX_PROBE_RADIUS,
+    MAX_TEETH,
+)
 
 PLAN_VERSION = 1
 ROLES = ("measure", "validation")
 KINDS = ("contact-lines", "grid")
-MAX_LINE_ID = (1 << 32) - 1
-"""Line ids are 0 .. 2**32 - 1 (the range both instrument protocols carry)."""
-MAX_LINE_TARGETS = 65536
-"""Targets per line at most (the serial protocol's limit; the Modbus map takes 2048)."""
-MAX_PLAN_TARGETS = 10_000_000
-"""Targets per plan at most."""
-MAX_TEETH = 1000
-MAX_PROBE_RADIUS = 100.0
-"""mm."""
-MAX_COORD_MM = 2000.0
-"""Largest |coordinate| of a target, mm (inside the ±2147 mm that int32 nm reach)."""
 _HASH = re.compile(r"[0-9a-f]{0,64}")
 
 

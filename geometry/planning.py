@@ -18,14 +18,9 @@ from toothscan.geometry.design import Design
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.flank import NominalFlank, nominal_flank
 from toothscan.geometry.kinematics import contact_angle, contact_ratio, gear_pair
+from toothscan.geometry.limits import MAX_LINE_TARGETS, MAX_PLAN_TARGETS, MAX_PROBE_RADIUS
 from toothscan.geometry.machine import rot_z
-from toothscan.geometry.plan import (
-    MAX_LINE_TARGETS,
-    MAX_PLAN_TARGETS,
-    MAX_PROBE_RADIUS,
-    ScanLine,
-    ScanPlan,
-)
+from toothscan.geometry.plan import ScanLine, ScanPlan
 
 LINE_SPACING = 1.0 / 16.0  # of the angular pitch
 _DENSE = 121

@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from toothscan.acquisition.store.reader import StoreReader
-from toothscan.acquisition.store.schema import Database
+from toothscan.acquisition.store.schema import LOCK_TIMEOUT_S, Database
 from toothscan.acquisition.store.writer import StoredLine, StoreWriter
+from toothscan.geometry.errors import BadInput
 
 __all__ = ["RunStore", "StoreReader", "StoreWriter", "StoredLine"]
 
@@ -29,8 +30,8 @@ class RunStore(StoreReader):
     """
 
     def __init__(self, path: str | Path, create: bool = True,
-                 synchronous: str = "NORMAL") -> None:
-        super().__init__(Database(path, create, synchronous))
+                 synchronous: str = "NORMAL", lock_timeout: float = LOCK_TIMEOUT_S) -> None:
+        super().__init__(Database(path, create, synchronous, lock_timeout))
         self.writer = StoreWriter(self.db)
 
     def __call__(self, name: str, doc: dict[str, Any]) -> None:
@@ -44,13 +45,23 @@ class RunStore(StoreReader):
         """Record the lines of a run that has no plan (an imported CSV)."""
         self.writer.declare_lines(run_id, lines)
 
-    def close(self) -> None:
-        """Commit what was received (an attempt in flight becomes 'interrupted') and close."""
-        self.writer.close()
-        self.db.close()
+    def check_writable(self) -> None:
+        """BadInput unless the store can be written now (see :meth:`Database.check_writable`)."""
+        self.db.check_writable()
+
+    def close(self, quiet: bool = False) -> None:
+        """Commit what was received (an attempt in flight becomes 'interrupted') and close;
+        ``quiet``: a store that cannot be written is closed without raising."""
+        try:
+            self.writer.close()
+        except BadInput:
+            if not quiet:
+                raise
+        finally:
+            self.db.close()
 
     def __enter__(self) -> RunStore:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(quiet=exc_type is not None)

@@ -7,12 +7,15 @@ Every listing is one query per table, whatever the number of runs; a run is show
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from toothscan.acquisition.checks import MAX_TIME
 from toothscan.acquisition.store.schema import Database, unpack_plan
 from toothscan.acquisition.store.writer import StoredLine
 from toothscan.geometry.errors import BadInput
@@ -77,11 +80,13 @@ class StoreReader:
         return rows[0][0]
 
     def status(self, run_id: str) -> str:
-        """'running', 'interrupted' (its process died without a stop), or the exit status."""
+        """'running', 'interrupted' (its process died without a stop), 'damaged', or the exit
+        status."""
         return self._summaries(run_id)[0]["status"]
 
     def runs(self) -> list[dict[str, Any]]:
-        """One summary per run, oldest first."""
+        """One summary per run, oldest first; a run whose record does not make sense is listed
+        with status 'damaged' and the reason (it never stops the listing of the others)."""
         return self._summaries()
 
     def _summaries(self, run_id: str | None = None) -> list[dict[str, Any]]:
@@ -89,26 +94,34 @@ class StoreReader:
         rows = self.db.query(_SUMMARIES.format(where=where), args)
         if run_id is not None and not rows:
             raise BadInput(f"{self.path}: no run {run_id!r}")
-        return [
-            {"run_id": rid, "created": created, "operator": operator, "part": json.loads(part),
-             "status": _shown_status(status, host, pid), "reason": reason,
-             "n_lines_planned": planned, "n_lines": lines, "n_samples": samples,
-             "n_faults": faults}
-            for _, rid, created, operator, part, status, reason, planned, lines, samples,
-            faults, host, pid in rows
-        ]
+        return [_summary(row) for row in rows]
 
     def run(self, run_id: str) -> dict[str, Any]:
         """Everything about one run except its samples: summary, plan, sessions, lines,
-        faults and attempts."""
+        faults and attempts. BadInput for a damaged run (naming what is wrong)."""
         run = self._run_key(run_id)
         summary = self._summaries(run_id)[0]
+        if summary["status"] == "damaged":
+            raise self._damaged(run_id, summary["damaged"])
+        try:
+            self._details(run, summary)
+        except (ValueError, TypeError, KeyError, IndexError, struct.error) as exc:
+            raise self._damaged(run_id, f"{type(exc).__name__}: {exc}") from None
+        return summary
+
+    def _damaged(self, run_id: str, why: str) -> BadInput:
+        return BadInput(f"{self.path}: run {run_id} is damaged ({why[:200]})")
+
+    def _details(self, run: int, summary: dict[str, Any]) -> None:
         (plan, design_hash, radius), = self.db.query(
             "SELECT plan, design_hash, probe_radius FROM runs WHERE id=?", (run,))
         summary.update(plan=None if plan is None else unpack_plan(plan),
-                       design_hash=design_hash, probe_radius=radius)
+                       design_hash=_text(design_hash, "design_hash"),
+                       probe_radius=_radius(radius))
         summary["sessions"] = [
-            {"session": s, "started": t0, "instrument": json.loads(inst), "stopped": t1,
+            {"session": s, "started": _time(t0, "session start"),
+             "instrument": _object(inst, "instrument"),
+             "stopped": None if t1 is None else _time(t1, "session stop"),
              "exit_status": st, "reason": why}
             for s, t0, inst, t1, st, why in self.db.query(
                 "SELECT session, started, instrument, stopped, exit_status, reason FROM sessions"
@@ -121,18 +134,31 @@ class StoreReader:
             (run,)), attempts)
         summary["faults"] = [
             {"line_id": lid, "kind": kind, "command": cmd, "detail": detail, "action": action,
-             "time": t}
+             "time": _time(t, "fault time")}
             for lid, kind, cmd, detail, action, t in self.db.query(
                 "SELECT line_id, kind, command, detail, action, time FROM faults WHERE run=?"
                 " ORDER BY ord", (run,))]
         summary["attempts"] = [
             {"line_id": lid, "attempt": att, "started": t0, "ended": t1, "samples": n,
              "status": status} for lid, att, t0, t1, n, status in attempts]
-        return summary
 
     def committed_lines(self, run_id: str) -> Iterator[tuple[StoredLine, int, np.ndarray]]:
         """Per committed line in plan order: the line (with normals, if known), the attempt,
         and its samples (:data:`SAMPLE_DTYPE`) ordered by target index."""
+        return self._guarded(run_id, self._committed_lines(run_id))
+
+    def _guarded(self, run_id: str, items: Iterator[Any]) -> Iterator[Any]:
+        """``items``, with a run that turns out damaged while read as BadInput."""
+        if self.status(run_id) == "damaged":
+            raise self._damaged(run_id, self._summaries(run_id)[0]["damaged"])
+        try:
+            yield from items
+        except (ValueError, TypeError, KeyError, IndexError, struct.error) as exc:
+            if isinstance(exc, BadInput):
+                raise
+            raise self._damaged(run_id, f"{type(exc).__name__}: {exc}") from None
+
+    def _committed_lines(self, run_id: str) -> Iterator[tuple[StoredLine, int, np.ndarray]]:
         import numpy as np
 
         run = self._run_key(run_id)
@@ -163,6 +189,9 @@ class StoreReader:
         Each attempt's samples follow its ``line_start`` in chunks of ``REPLAY_CHUNK``; faults
         reported during a line follow that line.
         """
+        return self._guarded(run_id, self._replay(run_id))
+
+    def _replay(self, run_id: str) -> Iterator[tuple[str, dict[str, Any]]]:
         run = self._run_key(run_id)
         (plan, design_hash, radius, operator, part), = self.db.query(
             "SELECT plan, design_hash, probe_radius, operator, part FROM runs WHERE id=?",
@@ -232,6 +261,61 @@ def _lines(rows: list[tuple], attempts: list[tuple]) -> list[dict[str, Any]]:
              "attempts": count.get(lid, 0), "committed": committed.get(lid, (None, None))[0],
              "n_samples": committed.get(lid, (None, None))[1]}
             for lid, tooth, flank, n in rows]
+
+
+STATUSES = ("running", "success", "abort", "fail")
+
+
+def _summary(row: tuple) -> dict[str, Any]:
+    """The summary of one run from its row of the listing; 'damaged' (with the reason) when
+    the row does not make sense."""
+    (_, rid, created, operator, part, status, reason, planned, lines, samples, faults, host,
+     pid) = row
+    out = {"run_id": str(rid), "created": None, "operator": "", "part": {}, "status": status,
+           "reason": reason if isinstance(reason, str) else "", "n_lines_planned": planned,
+           "n_lines": lines, "n_samples": samples, "n_faults": faults}
+    try:
+        out["created"] = _time(created, "start time")
+        out["operator"] = _text(operator, "operator")
+        out["part"] = _object(part, "part")
+        if status not in STATUSES:
+            raise ValueError(f"status {str(status)[:20]!r} is not one of {', '.join(STATUSES)}")
+        if host is None:
+            raise ValueError("no session: the start of the run was never recorded")
+    except ValueError as exc:
+        out.update(status="damaged", damaged=str(exc), reason=f"damaged: {exc}")
+        return out
+    out["status"] = _shown_status(status, host, pid)
+    return out
+
+
+def _time(value: Any, what: str) -> float:
+    if isinstance(value, int | float) and not isinstance(value, bool) and \
+            math.isfinite(value) and 0 <= value <= MAX_TIME:
+        return float(value)
+    raise ValueError(f"{what} {str(value)[:20]!r} is not a time")
+
+
+def _radius(value: Any) -> float:
+    if isinstance(value, int | float) and math.isfinite(value) and value > 0:
+        return float(value)
+    raise ValueError(f"probe radius {str(value)[:20]!r} is not a number of mm > 0")
+
+
+def _text(value: Any, what: str) -> str:
+    if isinstance(value, str):
+        return value
+    raise ValueError(f"{what} {str(value)[:20]!r} is not text")
+
+
+def _object(text: Any, what: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except (TypeError, ValueError, RecursionError):
+        value = None
+    if not isinstance(value, dict):
+        raise ValueError(f"{what} {str(text)[:20]!r} is not a JSON object")
+    return value
 
 
 def _shown_status(status: str, host: str | None, pid: int | None) -> str:

@@ -12,12 +12,14 @@ import json
 import sqlite3
 import struct
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import protect, unprotect
 
 APPLICATION_ID = 0x54534331  # "TSC1"
 SCHEMA_VERSION = 1
@@ -102,31 +104,46 @@ CREATE TABLE faults (
 """
 
 
+BUSY_TIMEOUT_S = 5.0
+"""SQLite's own wait for a lock held by another connection, per try."""
+LOCK_TIMEOUT_S = 60.0
+"""How long a writer keeps retrying to get the store's write lock before it gives up."""
+
+
 class Database:
     """The store's SQLite connection (autocommit off by hand: ``BEGIN`` / ``commit``).
 
     ``create`` makes the schema in an empty file; otherwise the file must be a toothscan store
-    of :data:`SCHEMA_VERSION`. Every failure is a :class:`BadInput` naming the file.
+    of :data:`SCHEMA_VERSION`. Several processes may open one store: writes go through
+    :meth:`transaction` (``BEGIN IMMEDIATE``, retried while another writer holds the lock, up
+    to ``lock_timeout`` s), and two processes may race to create a new store. Every failure is
+    a :class:`BadInput` naming the file. While open, the file is refused as an output
+    (:func:`toothscan.geometry.files.protect`).
     """
 
     def __init__(self, path: str | Path, create: bool = True,
-                 synchronous: str = "NORMAL") -> None:
+                 synchronous: str = "NORMAL", lock_timeout: float = LOCK_TIMEOUT_S) -> None:
         self.path = Path(path)
         if not create and not self.path.exists():
             raise BadInput(f"{self.path}: no such run store")
+        if self.path.exists() and not self.path.is_file():
+            raise BadInput(f"{self.path}: is not a file, expected a run store")
         if synchronous not in ("NORMAL", "FULL"):
             raise ValueError(f"synchronous={synchronous!r}: expected 'NORMAL' or 'FULL'")
         self.lock = threading.RLock()
+        self.lock_timeout = lock_timeout
         with self.errors():
-            self.conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            self.conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
+                                        timeout=BUSY_TIMEOUT_S)
         try:
             with self.errors():
+                self._retry_busy(lambda: self.conn.execute("PRAGMA journal_mode=WAL"))
                 self._check_or_create(create)
-                self.conn.execute("PRAGMA journal_mode=WAL")
                 self.conn.execute(f"PRAGMA synchronous={synchronous}")
         except BadInput:
             self.conn.close()
             raise
+        protect(self.path)
 
     @contextmanager
     def errors(self) -> Iterator[None]:
@@ -136,15 +153,56 @@ class Database:
         except sqlite3.DatabaseError as exc:
             raise BadInput(f"{self.path}: not a usable toothscan run store ({exc})") from None
 
+    def _retry_busy(self, fn: Callable[[], Any]) -> Any:
+        """``fn()``, retried while SQLite reports the database locked, up to lock_timeout."""
+        deadline = time.monotonic() + self.lock_timeout
+        while True:
+            try:
+                return fn()
+            except sqlite3.OperationalError as exc:
+                if not _busy(exc):
+                    raise
+                if time.monotonic() > deadline:
+                    raise BadInput(f"{self.path}: the run store stayed locked by another "
+                                   f"process for {self.lock_timeout:g} s") from None
+                time.sleep(0.05)
+
+    @contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """A write transaction (``BEGIN IMMEDIATE``): committed when the block ends, rolled
+        back if it raises. Waits for another writer's lock (see :meth:`_retry_busy`)."""
+        with self.lock:
+            with self.errors():
+                self._retry_busy(lambda: self.conn.execute("BEGIN IMMEDIATE"))
+            try:
+                yield self.conn
+                with self.errors():
+                    self.conn.commit()
+            except BaseException:
+                if self.conn.in_transaction:
+                    self.conn.rollback()
+                raise
+
+    def check_writable(self) -> None:
+        """BadInput unless this process can write the store now (read-only file, read-only
+        file system, a lock held past the timeout)."""
+        with self.transaction() as conn, self.errors():
+            conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+
     def _check_or_create(self, create: bool) -> None:
         app_id = self.conn.execute("PRAGMA application_id").fetchone()[0]
         n_tables = self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
         if app_id == 0 and n_tables == 0 and create:
-            self.conn.executescript(
-                f"BEGIN; {SCHEMA} PRAGMA application_id={APPLICATION_ID}; "
-                f"PRAGMA user_version={SCHEMA_VERSION}; COMMIT;"
-            )
-            return
+            with self.transaction() as conn:  # another process may be creating it too
+                app_id = conn.execute("PRAGMA application_id").fetchone()[0]
+                n_tables = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
+                if app_id == 0 and n_tables == 0:
+                    for statement in SCHEMA.split(";"):
+                        if statement.strip():
+                            conn.execute(statement)
+                    conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
+                    conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                    return
         if app_id != APPLICATION_ID:
             raise BadInput(f"{self.path}: not a toothscan run store (SQLite application id "
                            f"{app_id:#x})")
@@ -157,11 +215,17 @@ class Database:
     def query(self, sql: str, args: tuple = ()) -> list[tuple]:
         """All rows of one statement."""
         with self.lock, self.errors():
-            return self.conn.execute(sql, args).fetchall()
+            return self._retry_busy(lambda: self.conn.execute(sql, args).fetchall())
 
     def close(self) -> None:
         with self.lock:
+            unprotect(self.path)
             self.conn.close()
+
+
+def _busy(exc: sqlite3.OperationalError) -> bool:
+    text = str(exc).lower()
+    return "locked" in text or "busy" in text
 
 
 _PACKED = ("point", "normal", "probe_centre", "face", "profile")

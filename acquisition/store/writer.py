@@ -1,12 +1,18 @@
 """The store's writer: the document-stream subscriber that records runs (docs/run-store.md).
 
-It commits at ``start``, at every ``line_end`` (the checkpoint) and at ``stop``, so a crash
-of the process loses at most the line in flight; every attempt's samples are kept, and
-``attempts.status`` marks the committed attempt of each line.
+Every document is checked when it arrives (:mod:`toothscan.acquisition.checks`: its fields,
+and its references to the run's plan) and kept in memory; the documents received since the
+last checkpoint are written in one short transaction at ``start``, at every ``line_end`` (the
+checkpoint) and at ``stop``. So a crash of the process loses at most the line in flight,
+another process may write the same store between two checkpoints (the write lock is held for
+milliseconds, not for a line), and a document that fails its checks or a write that fails
+leaves nothing half-written. Every attempt's samples are kept, and ``attempts.status`` marks
+the committed attempt of each line.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import socket
@@ -16,11 +22,16 @@ from dataclasses import dataclass
 from itertools import repeat
 from typing import TYPE_CHECKING, Any
 
+from toothscan.acquisition.checks import PlannedLine, RunChecks, check_document
 from toothscan.acquisition.documents import DocumentRouter, samples_arrays
 from toothscan.acquisition.store.schema import Database, pack_plan
 
 if TYPE_CHECKING:
+    import sqlite3
+
     import numpy as np
+
+CHECKPOINTS = ("start", "line_end", "stop")
 
 
 @dataclass
@@ -53,20 +64,81 @@ class StoreWriter(DocumentRouter):
         self._ord: dict[int, int] = {}
         self._session: dict[int, int] = {}
         self._open: dict[int, _Open] = {}
+        self._checks: dict[str, RunChecks] = {}
+        self._pending: list[tuple[str, Any]] = []
         self._deferred = False
+        self._conn: sqlite3.Connection | None = None
 
     def __call__(self, name: str, doc: dict[str, Any]) -> None:
+        check_document(name, doc)
         with self.db.lock:
-            self._begin()
-            super().__call__(name, doc)
+            self._run_checks(name, doc).check(name, doc)
+            self._pending.append((name, doc))
+            if name in CHECKPOINTS and not self._deferred:
+                self.flush()
+
+    def _run_checks(self, name: str, doc: dict[str, Any]) -> RunChecks:
+        run_id = doc["run_id"]
+        if name == "start":
+            checks = RunChecks.from_start(doc)
+            if run_id in self._checks:  # a further session of a run in this stream
+                checks = self._checks[run_id]
+                checks.open = None
+            else:
+                self._resumed_checks(checks)
+            self._checks[run_id] = checks
+        if run_id not in self._checks:
+            raise ValueError(f"run {run_id} has no start document in this stream")
+        return self._checks[run_id]
+
+    def _resumed_checks(self, checks: RunChecks) -> None:
+        """A start of a run the store holds: what it has recorded of the run so far."""
+        rows = self.db.query("SELECT id, status FROM runs WHERE run_id=?", (checks.run_id,))
+        if not rows:
+            return
+        (run, status), = rows
+        if status == "success":
+            raise ValueError(f"run {checks.run_id} is complete: it cannot be resumed")
+        if not checks.lines:
+            checks.declare({lid: PlannedLine(n, tooth, flank) for lid, tooth, flank, n in
+                            self.db.query("SELECT line_id, tooth, flank, n_targets FROM lines"
+                                          " WHERE run=?", (run,))})
+        for line_id, attempt, n, state in self.db.query(
+                "SELECT line_id, attempt, n_samples, status FROM attempts WHERE run=?", (run,)):
+            checks.attempts.setdefault(line_id, set()).add(attempt)
+            if state == "committed":
+                checks.committed[line_id] = n
+
+    def flush(self) -> None:
+        """Write the documents received since the last checkpoint in one transaction; on a
+        failure nothing of them is written and they stay pending (BadInput names the store)."""
+        with self.db.lock:
+            if not self._pending:
+                return
+            state = copy.deepcopy((self._keys, self._ord, self._session, self._open))
+            try:
+                with self.db.transaction() as conn, self.db.errors():
+                    self._conn = conn
+                    for name, doc in self._pending:
+                        if name == "declare":
+                            self._declare(self._key(doc[0]), doc[1])
+                        elif name == "close":
+                            self._close_open(doc)
+                        else:
+                            super().__call__(name, doc)
+            except BaseException:
+                self._keys, self._ord, self._session, self._open = state
+                raise
+            finally:
+                self._conn = None
+            self._pending.clear()
 
     def close(self) -> None:
-        """Commit what was received (an attempt in flight becomes 'interrupted')."""
+        """Write what was received (an attempt in flight becomes 'interrupted')."""
         with self.db.lock:
-            for run in list(self._open):
-                self._close_open(run)
-            if self.db.conn.in_transaction:
-                self.db.conn.commit()
+            if self._pending:
+                self._pending += [("close", run_id) for run_id in self._checks]
+            self.flush()
 
     @contextmanager
     def deferred(self) -> Iterator[None]:
@@ -74,35 +146,30 @@ class StoreWriter(DocumentRouter):
         with self.db.lock:
             self._deferred = True
             try:
-                self._begin()
                 yield
+                self.flush()
             except BaseException:
-                self.db.conn.rollback()
+                self._pending.clear()
                 raise
-            else:
-                self.db.conn.commit()
             finally:
                 self._deferred = False
 
     def declare_lines(self, run_id: str, lines: list[StoredLine]) -> None:
         """Record the lines of a run that has no plan (an imported CSV)."""
         with self.db.lock:
-            self._begin()
-            self._declare(self._key(run_id), lines)
-            self._commit()
+            if run_id not in self._checks:
+                raise ValueError(f"run {run_id} has no start document in this stream")
+            self._checks[run_id].declare({li.line_id: PlannedLine(li.n_targets, li.tooth,
+                                                                  li.flank) for li in lines})
+            self._pending.append(("declare", (run_id, lines)))
+            if not self._deferred:
+                self.flush()
 
-    # ---- transactions and keys -----------------------------------------------------------
-
-    def _begin(self) -> None:
-        if not self.db.conn.in_transaction:
-            self.db.conn.execute("BEGIN")
-
-    def _commit(self) -> None:
-        if not self._deferred:
-            self.db.conn.commit()
+    # ---- keys ----------------------------------------------------------------------------
 
     def _sql(self, sql: str, args: tuple = ()) -> Any:
-        return self.db.conn.execute(sql, args)
+        assert self._conn is not None, "documents are written by flush()"
+        return self._conn.execute(sql, args)
 
     def _next_ord(self, run: int) -> int:
         self._ord[run] += 1
@@ -113,7 +180,7 @@ class StoreWriter(DocumentRouter):
             raise ValueError(f"run {run_id} has no start document in this stream")
         return self._keys[run_id]
 
-    # ---- the documents -------------------------------------------------------------------
+    # ---- the documents (called by flush, inside its transaction) -------------------------
 
     def on_start(self, doc: dict[str, Any]) -> None:
         row = self._sql("SELECT id, status FROM runs WHERE run_id=?", (doc["run_id"],)).fetchone()
@@ -127,7 +194,6 @@ class StoreWriter(DocumentRouter):
                   " VALUES (?,?,?,?,?,?,?)",
                   (run, session, self._next_ord(run), doc["time"], json.dumps(doc["instrument"]),
                    socket.gethostname(), os.getpid()))
-        self._commit()
 
     def _new_run(self, doc: dict[str, Any]) -> int:
         plan = doc["plan"]
@@ -145,7 +211,7 @@ class StoreWriter(DocumentRouter):
     def _resumed_run(self, run_id: str, run: int, status: str) -> tuple[int, int]:
         if status == "success":
             raise ValueError(f"run {run_id} is complete: it cannot be resumed")
-        session = self._sql("SELECT max(session) FROM sessions WHERE run=?",
+        session = self._sql("SELECT coalesce(max(session), 0) FROM sessions WHERE run=?",
                             (run,)).fetchone()[0] + 1
         self._ord[run] = max(
             self._sql(f"SELECT coalesce(max({col}), 0) FROM {table} WHERE run=?",
@@ -156,7 +222,7 @@ class StoreWriter(DocumentRouter):
         return run, session
 
     def _declare(self, run: int, lines: list[StoredLine]) -> None:
-        self.db.conn.executemany(
+        self._conn.executemany(  # type: ignore[union-attr]
             "INSERT INTO lines VALUES (?,?,?,?,?,?)",
             [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets)
              for pos, li in enumerate(lines)])
@@ -164,7 +230,7 @@ class StoreWriter(DocumentRouter):
 
         for li in lines:
             if li.normals is not None:
-                self.db.conn.executemany(
+                self._conn.executemany(  # type: ignore[union-attr]
                     "INSERT INTO targets VALUES (?,?,?,?,?,?)",
                     zip(repeat(run), repeat(li.line_id), range(len(li.normals)),
                         *np.asarray(li.normals, dtype=float).T.tolist(), strict=False))
@@ -189,7 +255,7 @@ class StoreWriter(DocumentRouter):
     def on_samples(self, doc: dict[str, Any]) -> None:
         run, cur = self._current(doc)
         seq, index, xyz = samples_arrays(doc)
-        self.db.conn.executemany(
+        self._conn.executemany(  # type: ignore[union-attr]
             "INSERT INTO samples VALUES (?,?,?,?,?,?,?,?)",
             zip(repeat(run), repeat(cur.line_id), repeat(cur.attempt), index.tolist(),
                 seq.tolist(), *xyz.T.tolist(), strict=False))
@@ -197,16 +263,12 @@ class StoreWriter(DocumentRouter):
 
     def on_line_end(self, doc: dict[str, Any]) -> None:
         run, cur = self._current(doc)
-        if doc["n_samples"] != cur.count:
-            raise ValueError(f"{doc['run_id']}: line {cur.line_id} attempt {cur.attempt} ends "
-                             f"with n_samples={doc['n_samples']} but {cur.count} were received")
         self._sql("UPDATE attempts SET status='superseded' WHERE run=? AND line_id=?"
                   " AND status='committed'", (run, cur.line_id))
         self._sql("UPDATE attempts SET status='committed', ended=?, n_samples=? WHERE run=? AND "
                   "line_id=? AND attempt=?", (doc["time"], cur.count, run, cur.line_id,
                                                cur.attempt))
         del self._open[run]
-        self._commit()
 
     def on_fault(self, doc: dict[str, Any]) -> None:
         run = self._key(doc["run_id"])
@@ -223,9 +285,10 @@ class StoreWriter(DocumentRouter):
                    doc["n_lines"], doc["n_samples"], run, self._session[run]))
         self._sql("UPDATE runs SET status=?, reason=? WHERE id=?",
                   (doc["exit_status"], doc["reason"], run))
-        self._commit()
 
-    def _close_open(self, run: int) -> None:
+    def _close_open(self, run: int | str) -> None:
+        if isinstance(run, str):  # a run id (from close)
+            run = self._keys.get(run, -1)
         cur = self._open.pop(run, None)
         if cur is not None:
             self._sql("UPDATE attempts SET status='interrupted', n_samples=? WHERE run=? AND "

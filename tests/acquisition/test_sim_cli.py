@@ -147,7 +147,7 @@ def test_alarm_fails_the_run_with_its_reason(sim_plan, design_path, tmp_path):
     data = json.loads(sim_plan.read_text())
     for target in data["lines"][3]["targets"]:
         for key in ("point", "probe_centre"):
-            target[key][2] += 5000.0  # far outside the axis travel
+            target[key][2] += 500.0  # far outside the axis travel
     plan = tmp_path / "plan.json"
     plan.write_text(json.dumps(data))
     db = tmp_path / "runs.db"
