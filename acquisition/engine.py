@@ -1,9 +1,14 @@
 """The run engine: executes a ScanPlan on an Instrument and emits the document stream.
 
 Fault policy (docs/acquisition.md): a line that fails with a timeout, a lost connection or a
-protocol error is re-scanned as a new attempt after a reconnect, at most ``max_attempts`` times
-per line; an alarm stops the run (exit status 'fail'); :meth:`RunEngine.request_stop` ends the
-run after the current line and :meth:`RunEngine.abort` at once (exit status 'abort').
+protocol error (a malformed reply, a sample that does not continue the line or lies more than
+MAX_SAMPLE_DISTANCE mm from its target) is re-scanned as a new attempt after a reconnect, at
+most ``max_attempts`` times per line; an alarm stops the run (exit status 'fail');
+:meth:`RunEngine.request_stop` ends the run after the current line and :meth:`RunEngine.abort`
+at once (exit status 'abort'). At most MAX_FAULTS_PER_ATTEMPT fault documents are sent per
+attempt; further faults are counted and summed up in one document when the attempt ends.
+A sink that fails (the store, the JSONL file) ends the run at once: the instrument is aborted
+and :class:`SinkFailed` (a BadInput naming the sink and the run) is raised.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from toothscan.acquisition.checks import MAX_SAMPLE_DISTANCE
 from toothscan.acquisition.documents import Subscriber, new_run_id
 from toothscan.acquisition.resume import ResumeState
 from toothscan.drivers.instrument import (
@@ -34,6 +40,10 @@ from toothscan.geometry.errors import BadInput
 from toothscan.geometry.plan import ScanLine, ScanPlan
 
 RADIUS_TOLERANCE = 1e-6  # mm
+MAX_FAULTS_PER_ATTEMPT = 20
+"""Fault documents per line attempt (and per run outside lines) before they are summed up."""
+MAX_DETAIL = 2000
+"""Characters of a fault detail kept."""
 
 
 @dataclass
@@ -55,6 +65,10 @@ class _Aborted(Exception):
 
 class _Failed(Exception):
     """The run cannot go on; the message is the stop reason."""
+
+
+class SinkFailed(BadInput):
+    """A subscriber (the store, the JSONL file) failed: the run stopped without a stop."""
 
 
 class RunEngine:
@@ -87,6 +101,8 @@ class RunEngine:
         self._run_id = ""
         self._line_id: int | None = None
         self._counts = {"lines": 0, "samples": 0, "received": 0, "faults": 0}
+        self._sent_faults = 0  # fault documents sent in this attempt (or outside lines)
+        self._suppressed: dict[str, int] = {}  # kind -> faults not sent in this attempt
 
     # ---- control, safe from signal handlers and other threads ----------------------------
 
@@ -138,26 +154,33 @@ class RunEngine:
         self._wake.clear()
         self._counts = {"lines": len(resume.done), "samples": resume.n_samples, "received": 0,
                         "faults": 0}
-        self._emit("start", {
-            "run_id": self._run_id, "time": self.clock(), "plan": plan.to_dict(),
-            "design_hash": plan.design_hash or design_hash, "instrument": identity.to_dict(),
-            "operator": operator, "part": part or {}, "probe_radius": plan.probe_radius,
-        })
+        self._sent_faults, self._suppressed = 0, {}
         previous_listener = self.instrument.fault_listener
         self.instrument.fault_listener = self._driver_fault
         try:
-            status, reason = self._lines(plan, resume)
-        except _Aborted:
-            status, reason = "abort", self._abort_reason
-        except _Failed as exc:
-            status, reason = "fail", str(exc)
+            self._emit("start", {
+                "run_id": self._run_id, "time": self.clock(), "plan": plan.to_dict(),
+                "design_hash": plan.design_hash or design_hash,
+                "instrument": identity.to_dict(), "operator": operator, "part": part or {},
+                "probe_radius": plan.probe_radius,
+            })
+            try:
+                status, reason = self._lines(plan, resume)
+            except _Aborted:
+                status, reason = "abort", self._abort_reason
+            except _Failed as exc:
+                status, reason = "fail", str(exc)
+            self._flush_suppressed()
+            self._emit("stop", {
+                "run_id": self._run_id, "exit_status": status, "reason": reason,
+                "time": self.clock(), "n_lines": self._counts["lines"],
+                "n_samples": self._counts["samples"],
+            })
+        except SinkFailed:
+            self._abort_instrument()
+            raise
         finally:
             self.instrument.fault_listener = previous_listener
-        self._emit("stop", {
-            "run_id": self._run_id, "exit_status": status, "reason": reason,
-            "time": self.clock(), "n_lines": self._counts["lines"],
-            "n_samples": self._counts["samples"],
-        })
         return RunResult(self._run_id, status, reason, self._counts["lines"],
                          self._counts["samples"], self._counts["received"],
                          self._counts["faults"])
@@ -188,6 +211,11 @@ class RunEngine:
                 raise _Aborted from None
             self._fault(_kind(exc), command, str(exc), "stopped the run")
             raise _Failed(f"{command} failed: {exc}") from None
+        except SinkFailed:
+            raise
+        except BadInput as exc:  # a reply the driver could not decode
+            self._fault("protocol", command, str(exc), "stopped the run")
+            raise _Failed(f"{command} failed: {exc}") from None
 
     def _scan_with_retries(self, line: ScanLine, flank: str, first_attempt: int) -> None:
         self._line_id = line.id
@@ -199,8 +227,17 @@ class RunEngine:
                 "flank": flank, "n_targets": len(line), "attempt": attempt,
                 "time": self.clock(),
             })
+            self._sent_faults, self._suppressed = 0, {}
             try:
-                n = self._scan_line(line, attempt)
+                try:
+                    n = self._scan_line(line, attempt)
+                finally:
+                    self._flush_suppressed()
+            except SinkFailed:
+                raise
+            except BadInput as exc:  # a reply the driver could not decode
+                self._fault("protocol", "scan_line", str(exc), "stopped the run")
+                raise _Failed(f"line {line.id}: {exc}") from None
             except InstrumentError as exc:
                 if self._abort_reason:
                     raise _Aborted from None
@@ -222,6 +259,7 @@ class RunEngine:
             self._counts["lines"] += 1
             self._counts["samples"] += n
             self._line_id = None
+            self._sent_faults = 0
             return
 
     def _scan_line(self, line: ScanLine, attempt: int) -> int:
@@ -273,17 +311,40 @@ class RunEngine:
     def _fault(self, kind: str, command: str, detail: str, action: str,
                line_id: int | None = None) -> None:
         self._counts["faults"] += 1
+        if self._sent_faults >= MAX_FAULTS_PER_ATTEMPT:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return
+        self._sent_faults += 1
         self._emit("fault", {"run_id": self._run_id,
                              "line_id": self._line_id if line_id is None else line_id,
-                             "kind": kind, "command": command, "detail": detail,
-                             "action": action, "time": self.clock()})
+                             "kind": kind, "command": command[:200],
+                             "detail": _clip(detail), "action": _clip(action),
+                             "time": self.clock()})
+
+    def _flush_suppressed(self) -> None:
+        """One fault document for the faults of this attempt that were not sent one by one."""
+        if not self._suppressed:
+            return
+        counts = ", ".join(f"{n} {kind}" for kind, n in sorted(self._suppressed.items()))
+        self._suppressed = {}
+        self._emit("fault", {"run_id": self._run_id, "line_id": self._line_id,
+                             "kind": "suppressed", "command": "",
+                             "detail": f"{counts} more faults after the first "
+                                       f"{MAX_FAULTS_PER_ATTEMPT} of this attempt",
+                             "action": "counted, not recorded one by one",
+                             "time": self.clock()})
 
     def _emit(self, name: str, doc: dict[str, Any]) -> None:
-        """Send a document to every subscriber (their errors end the run) and observer (an
-        observer that raises is detached, with a fault document)."""
+        """Send a document to every subscriber (their errors end the run: SinkFailed) and
+        observer (an observer that raises is detached, with a fault document)."""
         with self._lock:
             for subscriber in self.subscribers:
-                subscriber(name, doc)
+                try:
+                    subscriber(name, doc)
+                except Exception as exc:  # noqa: BLE001 - every sink failure ends the run
+                    raise SinkFailed(f"{exc} (run {self._run_id} stopped at the {name} "
+                                     f"document; `toothscan resume {self._run_id}` continues "
+                                     "it)") from None
             failed = []
             for observer in self.observers:
                 try:
@@ -323,12 +384,24 @@ def _kind(exc: InstrumentError) -> str:
 
 
 def _check_batch(url: str, line: ScanLine, batch: SampleBatch, expected: int) -> None:
-    """A batch must continue the line: indices expected, expected + 1, ... and (k, 3) points."""
+    """A batch must continue the line: indices expected, expected + 1, ... and (k, 3) points,
+    each within MAX_SAMPLE_DISTANCE mm of its probe-centre target."""
     k = len(batch)
     if (batch.line_id != line.id or batch.xyz.shape != (k, 3) or len(batch.index) != k
+            or k == 0 or expected + k > len(line)
             or not np.array_equal(batch.index, np.arange(expected, expected + k))
             or not np.isfinite(batch.xyz).all()):
         raise ProtocolError(url, "scan_line", "",
                             f"line {line.id}: batch of {k} samples does not continue at "
                             f"index {expected} (got line {batch.line_id}, indices "
                             f"{batch.index[:1].tolist()}..{batch.index[-1:].tolist()})")
+    far = np.linalg.norm(batch.xyz - line.probe_centres[expected:expected + k], axis=1)
+    j = int(np.argmax(far))
+    if far[j] > MAX_SAMPLE_DISTANCE:
+        raise ProtocolError(url, "scan_line", "",
+                            f"line {line.id}: sample {expected + j} lies {far[j]:.3f} mm from "
+                            f"its target (at most {MAX_SAMPLE_DISTANCE:g} mm)")
+
+
+def _clip(text: str) -> str:
+    return text if len(text) <= MAX_DETAIL else text[:MAX_DETAIL - 3] + "..."

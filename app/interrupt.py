@@ -1,4 +1,5 @@
-"""Ctrl-C during a run: the first asks to stop after the current line, the second aborts."""
+"""Signals during a run: Ctrl-C (SIGINT), SIGTERM and SIGHUP each ask the engine to stop after
+the current line the first time, and to abort at once (the instrument too) the second time."""
 
 from __future__ import annotations
 
@@ -10,25 +11,43 @@ from types import FrameType
 
 from toothscan.acquisition.engine import RunEngine
 
+SIGNALS = {  # signal -> (reason of the stop, reason of the abort)
+    signal.SIGINT: ("stopped by the operator (Ctrl-C)", "aborted by the operator (Ctrl-C twice)"),
+    signal.SIGTERM: ("stopped by SIGTERM", "aborted by a second SIGTERM"),
+    signal.SIGHUP: ("stopped by SIGHUP (the terminal closed)", "aborted by a second SIGHUP"),
+}
+
+
+def _say(text: str) -> None:
+    """A note on stderr, which may be gone (SIGHUP: the terminal closed)."""
+    try:
+        sys.stderr.write(text)
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        pass
+
 
 @contextmanager
 def ctrl_c_stops(engine: RunEngine) -> Iterator[None]:
-    """While active, SIGINT #1 calls ``engine.request_stop`` and SIGINT #2 ``engine.abort``."""
-    presses = 0
+    """While active, the first SIGINT, SIGTERM or SIGHUP calls ``engine.request_stop`` and the
+    second ``engine.abort``."""
+    signals = 0
 
     def handler(signum: int, frame: FrameType | None) -> None:
-        nonlocal presses
-        presses += 1
-        if presses == 1:
-            sys.stderr.write("\ntoothscan: stopping after the current line "
-                             "(Ctrl-C again to abort now)\n")
-            engine.request_stop("stopped by the operator (Ctrl-C)")
+        nonlocal signals
+        signals += 1
+        stop, abort = SIGNALS[signal.Signals(signum)]
+        if signals == 1:
+            again = "Ctrl-C" if signum == signal.SIGINT else "the signal"
+            _say(f"\ntoothscan: stopping after the current line ({again} again to abort now)\n")
+            engine.request_stop(stop)
         else:
-            sys.stderr.write("\ntoothscan: aborting\n")
-            engine.abort("aborted by the operator (Ctrl-C twice)", in_thread=True)
+            _say("\ntoothscan: aborting\n")
+            engine.abort(abort, in_thread=True)
 
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {sig: signal.signal(sig, handler) for sig in SIGNALS}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)

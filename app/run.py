@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 import threading
 from collections.abc import Iterable
 from contextlib import ExitStack, nullcontext
@@ -44,13 +45,23 @@ def run_scan(
         sinks: list[Subscriber] = [store]
         if jsonl is not None:
             sinks.append(stack.enter_context(JsonlWriter(jsonl, append=resume is not None)))
-        observers = list(subscribers)
+        observers = [_announce, *subscribers]
         if progress:
             observers.append(ProgressDisplay(done_lines=len(resume.done) if resume else 0))
         engine = RunEngine(instrument, sinks, observers=observers, **engine_options)
         main = threading.current_thread() is threading.main_thread()
         with ctrl_c_stops(engine) if main else nullcontext():
             return engine.run(plan, run_id=run_id, operator=operator, part=part, resume=resume)
+
+
+def _announce(name: str, doc: dict[str, Any]) -> None:
+    """The run id on stderr as soon as the run starts (so it is known after a crash)."""
+    if name == "start":
+        try:
+            sys.stderr.write(f"toothscan: run {doc['run_id']} started\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):  # stderr gone (SIGHUP): the store has the id
+            pass
 
 
 def select_tooth(plan: ScanPlan, tooth: int) -> ScanPlan:

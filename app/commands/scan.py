@@ -35,6 +35,7 @@ def scan(plan_path: str, url: str, db: str, part: str | None, tooth: int | None,
     if tooth is not None:
         plan = select_tooth(plan, tooth)
     with RunStore(db) as store:
+        store.check_writable()
         instrument = connect_instrument(url)
         try:
             result = run_scan(plan, instrument, store, jsonl=jsonl, operator=operator,
@@ -59,6 +60,7 @@ def resume(run: str, url: str, db: str, jsonl: str | None) -> None:
             raise BadInput(f"run {run_id} is {'complete' if status == 'success' else 'running'}:"
                            " nothing to resume")
         info = store.run(run_id)
+        store.check_writable()
         if info["plan"] is None:
             raise BadInput(f"run {run_id} was imported without a plan: it cannot be resumed")
         plan = ScanPlan.from_dict(info["plan"], where=f"{db}:{run_id}.plan")

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import sqlite3
 from pathlib import Path
 
 import click
 
-from toothscan.acquisition.jsonl import JsonlWriter, read_jsonl
+from toothscan.acquisition.jsonl import read_jsonl, write_jsonl
 from toothscan.acquisition.store import RunStore
 from toothscan.csv_runs import export_csv, import_csv
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import check_output
+from toothscan.geometry.limits import MAX_PROBE_RADIUS
 
 
 @click.command()
@@ -25,16 +26,13 @@ def export(run: str, db: str, fmt: str, output: str, tooth: int | None,
            flank: str | None) -> None:
     """Export a run: the committed lines as CSV, or every document as JSONL."""
     with RunStore(db, create=False) as store:
+        check_output(output, f"{fmt.upper()} export")
         run_id = store.resolve(run)
         if fmt == "csv":
             n = export_csv(store, run_id, output, tooth, flank)
             click.echo(f"{run_id}: {n} samples -> {output}")
             return
-        n = 0
-        with JsonlWriter(output) as writer:
-            for name, doc in store.replay(run_id):
-                writer(name, doc)
-                n += 1
+        n = write_jsonl(output, store.replay(run_id))
         click.echo(f"{run_id}: {n} documents -> {output}")
 
 
@@ -51,8 +49,9 @@ def import_(file: str, db: str, probe_radius: float | None, part: str | None,
     path = Path(file)
     with RunStore(db) as store:
         if path.suffix.lower() == ".csv":
-            if probe_radius is None or probe_radius <= 0:
-                raise BadInput(f"{path}: a CSV import needs --probe-radius (mm, > 0)")
+            if probe_radius is None or not 0 < probe_radius <= MAX_PROBE_RADIUS:
+                raise BadInput(f"{path}: a CSV import needs --probe-radius (mm, > 0 and at "
+                               f"most {MAX_PROBE_RADIUS:g}), got {probe_radius}")
             run_id = import_csv(store, path, probe_radius, operator,
                                 {"serial": part} if part else {})
         else:
@@ -66,6 +65,9 @@ def import_jsonl(store: RunStore, path: Path) -> str:
     with store.deferred():
         for lineno, name, doc in read_jsonl(path):
             if name == "start" and doc["run_id"] not in run_ids:
+                if doc["plan"] is None:
+                    raise BadInput(f"{path}:{lineno}: start document without a plan (import "
+                                   "a run without plan as CSV)")
                 if run_ids:
                     raise BadInput(f"{path}:{lineno}: a second run in one file")
                 if store.has_run(doc["run_id"]):
@@ -76,7 +78,9 @@ def import_jsonl(store: RunStore, path: Path) -> str:
                 raise BadInput(f"{path}:{lineno}: {name} document before the start of its run")
             try:
                 store(name, doc)
-            except (ValueError, KeyError, sqlite3.IntegrityError) as exc:
+            except BadInput:
+                raise
+            except ValueError as exc:
                 raise BadInput(f"{path}:{lineno}: {exc}") from None
     if not run_ids:
         raise BadInput(f"{path}: no documents")
