@@ -38,6 +38,10 @@ from toothscan.drivers.urls import parse_url
 from toothscan.geometry.errors import BadInput
 
 E_ABORTED = 8
+MOTION_TIMEOUT_S = 120.0
+"""Default of the URL option ``motion_timeout``: s for HOME and PROBE_POINT to finish."""
+LINE_TIMEOUT_S = 600.0
+"""Default of the URL option ``line_timeout``: s for a whole SCAN_LINE."""
 logging.getLogger("pymodbus").addHandler(logging.NullHandler())  # no last-resort stderr noise
 _EXC_TEXT = {1: "illegal function", 2: "illegal address", 3: "illegal value",
              4: "device failure", 6: "device busy"}
@@ -53,8 +57,8 @@ class ModbusInstrument(Instrument):
 
     def __init__(self, url: str, make_client: Callable[[], Any], unit: int = 1,
                  timeout: float = 1.0, retries: int = 3, backoff: float = 0.05,
-                 poll: float = 0.002, motion_timeout: float = 120.0,
-                 line_timeout: float = 600.0) -> None:
+                 poll: float = 0.002, motion_timeout: float = MOTION_TIMEOUT_S,
+                 line_timeout: float = LINE_TIMEOUT_S) -> None:
         self.url = url
         self.make_client = make_client
         self.unit = unit
@@ -71,10 +75,23 @@ class ModbusInstrument(Instrument):
     # --- link -------------------------------------------------------------------------------
 
     def connect(self) -> None:
+        """Connect, continue the tokens after the instrument's last one, and abort a motion
+        still running from an earlier session (a host that was killed), waiting for it."""
         self._open("connect")
-        last = self._status_regs("connect")[mm.S_COMMAND][0]  # go on after its last token
+        regs = self._status_regs("connect")
+        last = regs[mm.S_COMMAND][0]  # go on after its last token
         self._tokens = itertools.chain(range(last % 0xFFFF + 1, 0x10000),
                                        itertools.cycle(range(1, 0x10000)))
+        if regs[mm.S_FLAGS] & mm.FLAG_BUSY:
+            self.abort()
+            deadline = time.monotonic() + self.motion_timeout
+            while self._status_regs("connect")[mm.S_FLAGS] & mm.FLAG_BUSY:
+                if time.monotonic() > deadline:
+                    raise InstrumentTimeout(self.url, "connect", "busy",
+                                            "motion did not stop after ABORT")
+                time.sleep(max(self.poll, 0.01))
+            self.report(FaultEvent("busy", "connect", "a command of an earlier session was "
+                                   "running", "aborted it"))
 
     def close(self) -> None:
         if self.client is not None:
@@ -184,7 +201,9 @@ class ModbusInstrument(Instrument):
         return mm.regs_to_mm(regs[mm.S_POINT][2:])
 
     def abort(self) -> None:
-        self._command("abort", mm.CMD_ABORT, [], wait=False, check=False)
+        """Write ABORT. It is accepted at any time and does not take the token registers: the
+        aborted command keeps its token in 130 and ends with result 3, error 8."""
+        self._write("abort", mm.HR_COMMAND, [mm.CMD_ABORT, next(self._tokens)])
 
     def scan_line(self, line_id: int, probe_centres: np.ndarray, normals: np.ndarray
                   ) -> Iterator[SampleBatch]:
@@ -271,7 +290,8 @@ class ModbusInstrument(Instrument):
             if state in ("alarm", "aborted", "failed"):
                 self._raise_error("scan_line", regs, regs[mm.S_COMMAND][2])
             if time.monotonic() > deadline:
-                raise InstrumentTimeout(self.url, "scan_line", state, f"line {line_id} not done")
+                raise InstrumentTimeout(self.url, "scan_line", state, f"line {line_id} not done "
+                                        f"within line_timeout={self.line_timeout:g} s")
             if produced == got:
                 time.sleep(self.poll)
 
@@ -323,7 +343,9 @@ def factory_modbus(url: str, **opts: Any) -> ModbusInstrument:
     u = parse_url(url)
     unit = int(u.number("unit", 1, 0, 247))
     timeout = u.number("timeout", 1.0, 0.01, 600)
-    kw: dict[str, Any] = {"timeout": timeout, "retries": int(u.number("retries", 3, 0, 20))}
+    kw: dict[str, Any] = {"timeout": timeout, "retries": int(u.number("retries", 3, 0, 20)),
+                          "motion_timeout": u.number("motion_timeout", MOTION_TIMEOUT_S, 1, 3600),
+                          "line_timeout": u.number("line_timeout", LINE_TIMEOUT_S, 1, 86400)}
     if u.scheme == "modbus+tcp":
         host, port = u.host_port(502)
 

@@ -59,6 +59,7 @@ MAX_WRITE = 123  # registers per write request (Modbus limit)
 TARGETS_PER_WRITE = MAX_WRITE // TARGET_REGS  # 10
 
 CMD_HOME, CMD_SET_PROBE, CMD_SCAN_LINE, CMD_PROBE_POINT, CMD_ABORT = 1, 2, 3, 4, 5
+FLAG_HOMED, FLAG_BUSY = 1, 2  # bits of IR 101
 RESULT_NONE, RESULT_RUNNING, RESULT_DONE, RESULT_ERROR = 0, 1, 2, 3
 STATES = ("idle", "moving", "scanning", "alarm")
 LINE_STATES = ("none", "loaded", "scanning", "done", "aborted", "alarm", "failed")

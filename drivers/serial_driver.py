@@ -14,6 +14,7 @@ import random
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,10 @@ from toothscan.drivers.transport import LineTransport, Link, LinkDown
 from toothscan.geometry.errors import BadInput
 
 PROTOCOL = "toothscan-serial/1"
+MOTION_TIMEOUT_S = 120.0
+"""Default of the URL option ``motion_timeout``: s for Home and ProbePoint to finish."""
+LINE_TIMEOUT_S = 600.0
+"""Default of the URL option ``line_timeout``: s for a whole ScanLine."""
 ERR_ABORTED = 8
 READ_ONLY = {"Identify", "Status", "LineStatus", "Resend", "Sync"}
 
@@ -67,8 +72,8 @@ class SerialInstrument(Instrument):
         timeout: float = 2.0,
         retries: int = 3,
         backoff: float = 0.05,
-        motion_timeout: float = 120.0,
-        line_timeout: float = 600.0,
+        motion_timeout: float = MOTION_TIMEOUT_S,
+        line_timeout: float = LINE_TIMEOUT_S,
     ) -> None:
         self.url = url
         self.link = link
@@ -85,25 +90,42 @@ class SerialInstrument(Instrument):
     # --- interface ------------------------------------------------------------------------
 
     def connect(self) -> None:
-        """Open the port and start a session (Sync clears the instrument's reply cache)."""
+        """Open the port and start a session (Sync clears the instrument's reply cache). A
+        motion still running from an earlier session (a host that was killed) is aborted and
+        waited for, so the new session starts with the instrument idle."""
         try:
             self.link.open()
         except LinkDown:
             self._reconnect("connect", "could not open port")
         self._command("Sync", random.randrange(1 << 30))
+        state = self.status().state
+        if state in ("moving", "scanning"):
+            self._command("Abort")
+            self._wait_idle("connect")
+            self.report(FaultEvent("busy", "connect", f"instrument was {state} (a command of "
+                                   "an earlier session)", "aborted it"))
+
+    def _wait_idle(self, command: str) -> None:
+        """Poll Status until no motion runs (at most motion_timeout s)."""
+        deadline = time.monotonic() + self.motion_timeout
+        while self.status().state in ("moving", "scanning"):
+            if time.monotonic() > deadline:
+                raise InstrumentTimeout(self.url, command, "", "motion did not stop after Abort")
+            time.sleep(min(0.05, self.timeout))
 
     def close(self) -> None:
         self.link.close()
 
     def identify(self) -> Identity:
         args = self._data_call("Identify", "Identity", 5)
-        ident = Identity(
-            model=sc.arg_str(args[0], "model"),
-            firmware=sc.arg_str(args[1], "firmware"),
-            protocol_version=sc.arg_str(args[2], "protocol"),
-            serial_number=sc.arg_str(args[3], "serial number"),
-            probe_radius=sc.arg_float(args[4], "probe radius"),
-        )
+        with self._decoding("Identify", args):
+            ident = Identity(
+                model=sc.arg_str(args[0], "model"),
+                firmware=sc.arg_str(args[1], "firmware"),
+                protocol_version=sc.arg_str(args[2], "protocol"),
+                serial_number=sc.arg_str(args[3], "serial number"),
+                probe_radius=sc.arg_float(args[4], "probe radius"),
+            )
         if ident.protocol_version != PROTOCOL:
             raise ProtocolError(self.url, "Identify", ident.protocol_version,
                                 f"protocol {ident.protocol_version!r} is not {PROTOCOL!r}")
@@ -111,14 +133,25 @@ class SerialInstrument(Instrument):
 
     def status(self) -> Status:
         a = self._data_call("Status", "Status", 8)
-        return Status(
-            state=sc.arg_str(a[0], "state"),
-            homed=sc.arg_int(a[1], "homed", 0, 1) == 1,
-            probe_radius=sc.arg_float(a[2], "probe radius"),
-            alarm_code=sc.arg_int(a[3], "alarm code", 0, 65535),
-            alarm_text=sc.arg_str(a[4], "alarm text"),
-            position=(sc.arg_float(a[5], "x"), sc.arg_float(a[6], "y"), sc.arg_float(a[7], "z")),
-        )
+        with self._decoding("Status", a):
+            return Status(
+                state=sc.arg_str(a[0], "state"),
+                homed=sc.arg_int(a[1], "homed", 0, 1) == 1,
+                probe_radius=sc.arg_float(a[2], "probe radius"),
+                alarm_code=sc.arg_int(a[3], "alarm code", 0, 65535),
+                alarm_text=sc.arg_str(a[4], "alarm text"),
+                position=(sc.arg_float(a[5], "x"), sc.arg_float(a[6], "y"),
+                          sc.arg_float(a[7], "z")),
+            )
+
+    @contextmanager
+    def _decoding(self, command: str, reply: object) -> Iterator[None]:
+        """A reply that does not decode is a ProtocolError (the engine re-scans), never
+        BadInput (which would blame the user's input)."""
+        try:
+            yield
+        except BadInput as exc:
+            raise ProtocolError(self.url, command, str(reply)[:80], str(exc)) from None
 
     def home(self) -> None:
         self._command("Home", wait=self.motion_timeout)
@@ -133,7 +166,8 @@ class SerialInstrument(Instrument):
         frames = self._command("ProbePoint", *c[0], *n[0], wait=self.motion_timeout,
                                data_reply=True)
         name, args = self._one_data(frames, "ProbePoint", "Point", 4)
-        return np.array([sc.arg_float(a, "coordinate") for a in args[1:]])
+        with self._decoding("ProbePoint", args):
+            return np.array([sc.arg_float(a, "coordinate") for a in args[1:]])
 
     def abort(self) -> None:
         if self._io_lock.acquire(blocking=False):
@@ -173,28 +207,48 @@ class SerialInstrument(Instrument):
         acc = _Accumulator(m, line_id, self)
         tag, _ = self._start("ScanLine", (line_id, m))
         deadline = time.monotonic() + self.line_timeout
+        # every frame of a line is a sample frame, its done, or a reply to an Abort: more
+        # than this many frames means the instrument is not scanning this line as asked
+        budget = 4 * (m // sc.MAX_SAMPLES_PER_FRAME + 1) + 64
         info: LineReport | None = None
         while info is None:
             if time.monotonic() > deadline:
-                raise InstrumentTimeout(self.url, "ScanLine", "", f"line {line_id} not done")
+                raise InstrumentTimeout(self.url, "ScanLine", "", f"line {line_id} not done "
+                                        f"within line_timeout={self.line_timeout:g} s")
             frame = self._next_frame("ScanLine", line_id)
             if frame is None:
                 info = self._resync(line_id)
                 continue
+            budget -= 1
+            if budget < 0:
+                raise ProtocolError(self.url, "ScanLine", frame.body[:40],
+                                    f"line {line_id}: far more frames than its {m} samples")
             if frame.tag != tag:
                 continue
             if frame.body.startswith("# S "):
-                acc.add(*sc.parse_samples_body(frame.body))
+                with self._decoding("ScanLine", frame.body[:40]):
+                    acc.add(*sc.parse_samples_body(frame.body))
                 if batch := acc.ready():
                     yield batch
             elif frame.kind == "%":
                 info = self._line_info(frame.body[1:].strip(), "ScanLine")
             elif frame.kind == "!":
                 self._raise_reply("ScanLine", frame)
+        self._check_report(info, line_id, m)
         self._recover(acc, info)
         if batch := acc.ready():
             yield batch
         acc.check_complete(info)
+
+    def _check_report(self, info: LineReport, line_id: int, m: int) -> None:
+        """The done reply must describe this line: m samples with consecutive sequence
+        numbers (so every later loop is bounded by m, never by numbers the peer sends)."""
+        if (info.line_id, info.n_samples, info.last_seq - info.first_seq + 1) != (line_id, m, m):
+            raise ProtocolError(
+                self.url, "ScanLine", f"Line({info.line_id},{info.state},{info.n_samples},"
+                f"{info.first_seq},{info.last_seq})",
+                f"done reply does not describe line {line_id} of {m} samples with consecutive "
+                "sequence numbers")
 
     def _resync(self, line_id: int) -> LineReport | None:
         """No frame for a while: ask where the line is; returns its info once it is done."""
@@ -225,7 +279,8 @@ class SerialInstrument(Instrument):
                 for frame in self._command("Resend", info.line_id, lo % sc.SEQ_MOD,
                                            hi % sc.SEQ_MOD):
                     if frame.body.startswith("# S "):
-                        acc.add(*sc.parse_samples_body(frame.body))
+                        with self._decoding("Resend", frame.body[:40]):
+                            acc.add(*sc.parse_samples_body(frame.body))
 
     def _line_status(self, line_id: int) -> LineReport:
         frames = self._command("LineStatus", line_id, data_reply=True)
@@ -413,6 +468,7 @@ class _Accumulator:
         self.by_seq: dict[int, tuple[int, np.ndarray]] = {}
         self.by_index: dict[int, int] = {}
         self.next_index = 0
+        self.duplicates = 0
 
     def add(self, seq32: np.ndarray, index: np.ndarray, xyz: np.ndarray) -> None:
         seq = self.owner._unwrap(seq32)
@@ -421,6 +477,11 @@ class _Accumulator:
                 raise ProtocolError(self.owner.url, "ScanLine", f"index {i}",
                                     f"sample index {i} outside line of {self.m}")
             if s in self.by_seq or i in self.by_index:
+                self.duplicates += 1
+                if self.duplicates > self.m + 64:
+                    raise ProtocolError(self.owner.url, "ScanLine", f"seq {s} index {i}",
+                                        f"{self.duplicates} repeated samples in a line of "
+                                        f"{self.m}")
                 self.owner.report(FaultEvent("duplicate", "ScanLine",
                                              f"sample seq {s} index {i} seen before",
                                              "dropped", self.line_id))
@@ -441,9 +502,10 @@ class _Accumulator:
         return SampleBatch(self.line_id, seq, idx, xyz)
 
     def missing(self, info: LineReport) -> list[tuple[int, int]]:
-        """Contiguous (lo, hi) seq ranges of the line not yet received."""
+        """Contiguous (lo, hi) seq ranges of the line not yet received (the report is one of
+        m consecutive numbers: see SerialInstrument._check_report)."""
         ranges: list[tuple[int, int]] = []
-        for s in range(info.first_seq, info.last_seq + 1):
+        for s in range(info.first_seq, info.first_seq + self.m):
             if s in self.by_seq:
                 continue
             if ranges and ranges[-1][1] == s - 1:
@@ -473,7 +535,9 @@ def factory_serial(url: str, **opts: object) -> SerialInstrument:
         u.host_port(7000)
         port = f"{u.scheme}://{u.target}"
     kw = {"timeout": u.number("timeout", 2.0, 0.01, 600),
-          "retries": int(u.number("retries", 3, 0, 20))}
+          "retries": int(u.number("retries", 3, 0, 20)),
+          "motion_timeout": u.number("motion_timeout", MOTION_TIMEOUT_S, 1, 3600),
+          "line_timeout": u.number("line_timeout", LINE_TIMEOUT_S, 1, 86400)}
     kw.update(opts)  # type: ignore[arg-type]
     try:
         return SerialInstrument(url, LineTransport(port, baud), **kw)  # type: ignore[arg-type]

@@ -4,8 +4,13 @@ Built on pymodbus's current server API: a :class:`pymodbus.simulator.SimDevice` 
 whose ``action=`` hook answers the input registers from the instrument's state, runs the
 commands written to the holding registers, and injects the transport faults ``delay``
 (in the hook), ``drop``, ``disconnect`` and, on RTU only, ``corrupt`` (on the outgoing
-frame). The asyncio servers run on one background thread; everything binds 127.0.0.1 unless
-told otherwise, and :meth:`ModbusSimServer.stop` releases every port.
+frame). Each connection's requests go through :class:`_Handler`: only function codes 3, 4,
+6 and 16 and only the server's unit id are served, and the connection is known to the hook,
+so the one-controlling-client rule holds (:class:`~simulator.server_links.Controller`: while a
+motion runs, commands and target uploads from another connection get exception 6). Requests
+outside the map's blocks get exception 2 (docs/modbus-map.md, "Requests and exceptions").
+The asyncio servers run on one background thread; everything binds 127.0.0.1 unless told
+otherwise, and :meth:`ModbusSimServer.stop` releases every port.
 """
 
 from __future__ import annotations
@@ -14,19 +19,23 @@ import asyncio
 import logging
 import threading
 import time
+from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from pymodbus import FramerType
 from pymodbus.constants import ExcCodes
+from pymodbus.pdu import ExceptionResponse
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
+from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from toothscan.drivers import modbus_map as mm
 from toothscan.geometry.errors import BadInput
 from toothscan.simulator.faults import FaultConfig
 from toothscan.simulator.instrument import SimAborted, SimAlarm, SimInstrument
+from toothscan.simulator.server_links import Controller
 
 logging.getLogger("pymodbus").addHandler(logging.NullHandler())  # no last-resort stderr noise
 
@@ -34,6 +43,19 @@ E_ABORTED, E_INTERNAL = 8, 9
 DEAD_S = 0.1  # s a serial line stays dead after a "disconnect" fault
 IR_SIZE = mm.IR_RING + mm.RING_SLOTS * mm.RECORD_REGS
 HR_SIZE = mm.HR_TARGETS + mm.MAX_TARGETS * mm.TARGET_REGS
+COMMAND_REGS = mm.HR_ARGS + 12  # HR 0..13: code, token, 12 arguments
+FUNCTION_CODES = (3, 4, 6, 16)
+IR_BLOCKS = ((mm.IR_MAGIC, mm.IDENTITY_REGS), (mm.STATUS_BASE, mm.STATUS_REGS),
+             (mm.IR_RING, IR_SIZE - mm.IR_RING))
+HR_BLOCKS = ((mm.HR_COMMAND, COMMAND_REGS), (mm.HR_TARGETS, HR_SIZE - mm.HR_TARGETS))
+UNIT_TOLERANCE = 1e-6  # |normal| of a target may differ from 1 by this much
+_CLIENT: ContextVar[object | None] = ContextVar("toothscan_modbus_client", default=None)
+"""The connection whose request the hook is answering (set by :class:`_Handler`)."""
+
+
+def in_block(blocks: tuple[tuple[int, int], ...], address: int, count: int) -> bool:
+    """Whether registers address..address+count-1 lie inside one of ``blocks``."""
+    return any(base <= address and address + count <= base + size for base, size in blocks)
 
 
 @dataclass
@@ -63,6 +85,7 @@ class ModbusInstrumentState:
         self.error = 0
         self.point = (0, np.zeros(3))
         self._worker: threading.Thread | None = None
+        self.controller = Controller()  # the connection whose motion runs
         ident = instrument.identify()
         self._identity = (
             [mm.MAGIC, mm.MAP_VERSION] + mm.str_to_regs(ident.model, 16)
@@ -121,19 +144,35 @@ class ModbusInstrumentState:
 
     # --- commands -------------------------------------------------------------------------
 
-    def command(self, values: list[int], holding: list[int], start: int) -> ExcCodes | None:
-        """A write that covers HR 0 and 1: run the command unless its token was accepted."""
+    def busy(self) -> bool:
+        """Whether a motion command runs."""
+        return self._worker is not None and self._worker.is_alive()
+
+    def refuses(self, client: object) -> bool:
+        """Whether a motion of another connection runs (one controlling client)."""
+        if not self.busy():
+            self.controller.release(self.controller.holder)
+            return False
+        return self.controller.refuses(client)
+
+    def command(self, values: list[int], holding: list[int], start: int,
+                client: object = None) -> ExcCodes | None:
+        """A write to HR 0: run the command unless its token was accepted (ABORT takes no
+        token: the aborted command keeps its token, result 3, error 8)."""
         if len(values) < 2:
             return ExcCodes.ILLEGAL_VALUE
         code, token = values[0], values[1]
         args = (list(values[2:]) + [0] * 12)[:12]
-        if token != 0 and token == self.token:
-            return None  # a re-sent command: already accepted, do not run it again
+        if token == 0:
+            return ExcCodes.ILLEGAL_VALUE
+        if self.refuses(client):
+            return ExcCodes.DEVICE_BUSY
         if code == mm.CMD_ABORT:
             self.inst.abort()
-            self._accept(token, mm.RESULT_DONE)
             return None
-        if self._worker is not None and self._worker.is_alive():
+        if token == self.token:
+            return None  # a re-sent command: already accepted, do not run it again
+        if self.busy():
             return ExcCodes.DEVICE_BUSY
         try:
             job = self._job(code, args, holding, start)
@@ -143,6 +182,8 @@ class ModbusInstrumentState:
             self._accept(token, mm.RESULT_DONE)
             return None
         self._accept(token, mm.RESULT_RUNNING)
+        self.controller.release(self.controller.holder)
+        self.controller.claim(client)
         self._worker = threading.Thread(target=self._run, args=(job,), daemon=True,
                                         name="modbus-motion")
         self._worker.start()
@@ -165,10 +206,12 @@ class ModbusInstrumentState:
                 raise BadInput(f"line of {n} targets")
             base = mm.HR_TARGETS - start
             c, a = mm.regs_to_targets(holding[base : base + n * mm.TARGET_REGS])
+            _check_unit(a)
             self.line = _LineState(line_id, "scanning", n)
             return lambda: self._scan(line_id, c, a)
         if code == mm.CMD_PROBE_POINT:
             c, a = mm.regs_to_targets(args)
+            _check_unit(a)
             return lambda: self._probe(c[0], a[0])
         raise BadInput(f"unknown command {code}")
 
@@ -225,19 +268,26 @@ class ModbusInstrumentState:
             if f is not None and f.draw("delay"):
                 await asyncio.sleep(f.delay_s)
             if fc == 4:
+                if not in_block(IR_BLOCKS, address, count):
+                    return ExcCodes.ILLEGAL_ADDRESS
                 self.fill_input(regs, start, address, count)
-            elif fc in (6, 16) and values is not None and address == mm.HR_COMMAND:
-                return self.command(list(values), regs, start)
-            elif fc in (6, 16) and values is not None and address < mm.HR_TARGETS:
-                return ExcCodes.ILLEGAL_ADDRESS if address < mm.HR_ARGS + 12 else None
-            return None
+                return None
+            if not in_block(HR_BLOCKS, address, count):
+                return ExcCodes.ILLEGAL_ADDRESS
+            if fc == 3:
+                return None
+            client = _CLIENT.get()
+            if address < mm.HR_TARGETS:  # the command block: one write of the whole command
+                if fc != 16 or address != mm.HR_COMMAND:
+                    return ExcCodes.ILLEGAL_ADDRESS
+                return self.command(list(values), regs, start, client)
+            return ExcCodes.DEVICE_BUSY if self.refuses(client) else None
 
-        bits = [False] * 16
         return SimDevice(
             id=unit,
             simdata=(
-                [SimData(0, values=bits, datatype=DataType.BITS)],
-                [SimData(0, values=bits, datatype=DataType.BITS, readonly=True)],
+                [SimData(0, values=[False] * 16, datatype=DataType.BITS, readonly=True)],
+                [SimData(0, values=[False] * 16, datatype=DataType.BITS, readonly=True)],
                 [SimData(0, count=HR_SIZE, values=0, datatype=DataType.REGISTERS)],
                 [SimData(0, count=IR_SIZE, values=0, datatype=DataType.REGISTERS,
                          readonly=True)],
@@ -280,6 +330,74 @@ def _close_connections(server: Any) -> None:
         conn.close()
 
 
+def _check_unit(normals: np.ndarray) -> None:
+    """BadInput unless every approach normal is a unit vector."""
+    norm = np.linalg.norm(normals, axis=1)
+    if (np.abs(norm - 1.0) > UNIT_TOLERANCE).any():
+        raise BadInput("approach normal is not a unit vector")
+
+
+class _Handler(ServerRequestHandler):
+    """One connection of a server: serves only :data:`FUNCTION_CODES` (else exception 1) and
+    only the server's unit id (TCP: exception 11 for another; a serial bus: silence), and
+    lets the register hook know which connection asks (:data:`_CLIENT`)."""
+
+    def __init__(self, owner: Any, unit: int, state: ModbusInstrumentState) -> None:
+        super().__init__(owner, owner.trace_packet, owner.trace_pdu, owner.trace_connect)
+        self.unit = unit
+        self.state = state
+
+    async def handle_request(self) -> None:
+        pdu = self.last_pdu
+        if not pdu:
+            return
+        if pdu.dev_id != self.unit:
+            if isinstance(self.server, ModbusTcpServer):  # on a serial bus: not for us
+                self._exception(pdu, ExcCodes.GATEWAY_NO_RESPONSE)
+            return
+        if pdu.function_code not in FUNCTION_CODES:
+            self._exception(pdu, ExcCodes.ILLEGAL_FUNCTION)
+            return
+        _CLIENT.set(self)
+        await super().handle_request()
+
+    def _exception(self, pdu: Any, code: ExcCodes) -> None:
+        response = ExceptionResponse(pdu.function_code, code)
+        response.transaction_id = pdu.transaction_id
+        response.dev_id = pdu.dev_id
+        self.server_send(response, self.last_addr)
+
+    def callback_disconnected(self, exc: Exception | None) -> None:
+        super().callback_disconnected(exc)
+        self.state.controller.release(self)
+
+
+def _serving(cls: type, unit: int, state: ModbusInstrumentState) -> type:
+    """``cls`` (a pymodbus server class) whose connections are :class:`_Handler`."""
+
+    class Server(cls):  # type: ignore[misc, valid-type]
+        def callback_new_connection(self) -> _Handler:
+            return _Handler(self, unit, state)
+
+    Server.__name__ = f"Toothscan{cls.__name__}"
+    return Server
+
+
+def _listen_error(host: str, port: int) -> str:
+    """Why a TCP port cannot be listened on (pymodbus reports only that it failed)."""
+    import socket
+
+    try:
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.bind((host, port))
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    except (TypeError, ValueError) as exc:
+        return str(exc)
+    return "the address was refused"
+
+
 class ModbusSimServer:
     """Modbus TCP and RTU servers for one instrument state, on a background asyncio loop."""
 
@@ -299,13 +417,14 @@ class ModbusSimServer:
 
         async def start() -> tuple[str, int]:
             trace, box = self.state.tracer(corrupt=False)
-            srv = ModbusTcpServer(self.state.device(unit), address=(host, port),
-                                  trace_packet=trace)
+            server = _serving(ModbusTcpServer, unit, self.state)
+            srv = server(self.state.device(unit), address=(host, port), trace_packet=trace)
             box.append(srv)
             try:
                 await srv.serve_forever(background=True)
-            except RuntimeError:
-                raise BadInput(f"modbus-tcp: cannot listen on {host}:{port}") from None
+            except (RuntimeError, OSError) as exc:
+                raise BadInput(f"modbus-tcp: cannot listen on {host}:{port} "
+                               f"({_listen_error(host, port)})") from exc
             self._servers.append(srv)
             return srv.transport.sockets[0].getsockname()[:2]
 
@@ -316,8 +435,9 @@ class ModbusSimServer:
 
         async def start() -> str:
             trace, box = self.state.tracer(corrupt=True, line=not port.startswith("socket://"))
-            srv = ModbusSerialServer(self.state.device(unit), framer=FramerType.RTU, port=port,
-                                     baudrate=baud, trace_packet=trace, reconnect_delay=0.1)
+            server = _serving(ModbusSerialServer, unit, self.state)
+            srv = server(self.state.device(unit), framer=FramerType.RTU, port=port,
+                         baudrate=baud, trace_packet=trace, reconnect_delay=0.1)
             box.append(srv)
             try:
                 await srv.serve_forever(background=True)

@@ -30,6 +30,8 @@ KEEP_LINES = 16  # scan lines whose samples stay available for Resend
 
 E_CHECKSUM, E_SYNTAX, E_ARG, E_BUSY, E_TARGETS, E_RANGE, E_ABORTED, E_INTERNAL = (
     1, 2, 3, 4, 6, 7, 8, 9)
+MAX_RESEND = 0x10000  # samples one Resend may ask for
+UNIT_TOLERANCE = 1e-6  # |normal| of a target may differ from 1 by this much
 
 
 class Pacer:
@@ -165,6 +167,9 @@ class SerialProtocolServer:
             self.send(0, sc.call("! Error", E_CHECKSUM, "frame failed validation"))
             return
         tag, text = frame.tag, frame.body
+        if tag == 0:  # the host numbers its commands 1..99999; 00000 is the instrument's
+            self.send(0, sc.call("! Error", E_ARG, "tag 00000 is not a command tag"))
+            return
         with self._cache_lock:
             cached = self._cache.get(tag)
             if cached is not None and cached[0] == text:
@@ -180,13 +185,17 @@ class SerialProtocolServer:
             return
         try:
             name, args = sc.parse_call(text)
-            handler = self._handlers().get(name)
-            if handler is None:
-                raise BadInput(f"unknown command {name[:20]!r}")
+        except BadInput as exc:
+            self.send(tag, sc.call("! Error", E_SYNTAX, _clean(f"not a command: {exc}")))
+            return
+        handler = self._handlers().get(name)
+        if handler is None:
+            self.send(tag, sc.call("! Error", E_SYNTAX, _clean(f"unknown command {name}")))
+            return
+        try:
             handler(tag, args)
         except BadInput as exc:
-            self.send(tag, sc.call("! Error", E_SYNTAX if "command" in str(exc) else E_ARG,
-                                   _clean(str(exc))))
+            self.send(tag, sc.call("! Error", E_ARG, _clean(str(exc))))
 
     def _handlers(self) -> dict[str, Callable[[int, list[str]], None]]:
         return {
@@ -215,6 +224,9 @@ class SerialProtocolServer:
     def _set_probe(self, tag: int, args: list[str]) -> None:
         sc.expect_args(args, 1, "SetProbe")
         radius = sc.arg_float(args[0], "radius")
+        if self._busy.locked():
+            self.send(tag, sc.call("! Error", E_BUSY, "busy: a motion command is running"))
+            return
         self.send(tag, "&")
         try:
             self.inst.set_probe(radius)
@@ -236,8 +248,15 @@ class SerialProtocolServer:
         first = sc.arg_int(args[1], "first", 0, 0xFFFF)
         total = sc.arg_int(args[2], "total", 1, 0x10000)
         centres, normals = sc.unpack_targets(sc.arg_b64(args[3], "targets", 24))
+        if len(centres) > sc.MAX_TARGETS_PER_FRAME:
+            raise BadInput(f"{len(centres)} target records: at most "
+                           f"{sc.MAX_TARGETS_PER_FRAME} per LoadTargets")
+        if first % sc.MAX_TARGETS_PER_FRAME:
+            raise BadInput(f"first {first}: targets go in chunks starting at multiples of "
+                           f"{sc.MAX_TARGETS_PER_FRAME}")
         if first + len(centres) > total:
             raise BadInput(f"targets {first}..{first + len(centres) - 1} beyond total {total}")
+        _check_unit(normals, first)
         rec = self._lines.get(line_id)
         if rec is None or len(rec.centres) != total or rec.state != "loaded":
             rec = _Line(np.zeros((total, 3)), np.zeros((total, 3)), np.zeros(total, bool))
@@ -258,6 +277,7 @@ class SerialProtocolServer:
     def _probe_point(self, tag: int, args: list[str]) -> None:
         sc.expect_args(args, 6, "ProbePoint")
         v = np.array([sc.arg_float(a, "coordinate") for a in args])
+        _check_unit(v[None, 3:], 0)
 
         def run() -> list[str]:
             seq, xyz = self.inst.probe_sample(v[:3], v[3:])
@@ -325,11 +345,18 @@ class SerialProtocolServer:
         sc.expect_args(args, 3, "Resend")
         line_id = sc.arg_int(args[0], "line")
         lo, hi = sc.arg_int(args[1], "from"), sc.arg_int(args[2], "to")
+        count = (hi - lo) % sc.SEQ_MOD + 1  # from..to in sequence order, modulo 2**32
+        if count > MAX_RESEND:
+            raise BadInput(f"from {lo} to {hi}: {count} samples, at most {MAX_RESEND} "
+                           "(from must not be after to)")
         rec = self._lines.get(line_id)
         seqs = [s % sc.SEQ_MOD for s in rec.seq] if rec else []
         pos = {s: k for k, s in enumerate(seqs)}
-        want = [(lo + k) % sc.SEQ_MOD for k in range(((hi - lo) % sc.SEQ_MOD) + 1)]
-        if not want or len(want) > 0x10000 or any(s not in pos for s in want):
+        if count > len(pos):
+            self.send(tag, sc.call("! Error", E_RANGE, f"seq {lo}..{hi} not buffered for line"))
+            return
+        want = [(lo + k) % sc.SEQ_MOD for k in range(count)]
+        if any(s not in pos for s in want):
             self.send(tag, sc.call("! Error", E_RANGE, f"seq {lo}..{hi} not buffered for line"))
             return
         self.send(tag, "&")
@@ -398,6 +425,15 @@ def _error_body(exc: Exception) -> str:
     if isinstance(exc, ValueError | BadInput):
         return sc.call("! Error", E_ARG, _clean(str(exc)))
     return sc.call("! Error", E_INTERNAL, _clean(f"{type(exc).__name__}: {exc}"))
+
+
+def _check_unit(normals: np.ndarray, first: int) -> None:
+    """BadInput unless every approach normal is a unit vector."""
+    norm = np.linalg.norm(normals, axis=1)
+    bad = np.flatnonzero(np.abs(norm - 1.0) > UNIT_TOLERANCE)
+    if bad.size:
+        j = int(bad[0])
+        raise BadInput(f"normal of target {first + j} has length {norm[j]:.6g}, expected 1")
 
 
 def _clean(text: str) -> str:

@@ -5,6 +5,10 @@ releases every pty, port and thread on :meth:`SimServers.stop` (also as a contex
 Endpoint strings are what ``toothscan simulate`` prints: ``serial: /dev/pts/N``,
 ``serial: socket://127.0.0.1:7000``, ``modbus-tcp: 127.0.0.1:5020``,
 ``modbus-rtu: /dev/pts/M`` or ``modbus-rtu: socket://127.0.0.1:5021``.
+
+Every TCP endpoint binds a loopback address unless ``allow_remote`` is given
+(:func:`~simulator.server_links.bind_host`); each non-loopback one adds a line to
+:attr:`SimServers.warnings`.
 """
 
 from __future__ import annotations
@@ -14,11 +18,12 @@ from toothscan.simulator.faults import FaultConfig
 from toothscan.simulator.instrument import SimInstrument
 from toothscan.simulator.modbus_server import ModbusInstrumentState, ModbusSimServer
 from toothscan.simulator.serial_server import SerialProtocolServer
-from toothscan.simulator.server_links import PtyLink, PtyPair, TcpLink, TtyLink
+from toothscan.simulator.server_links import PtyLink, PtyPair, TcpLink, TtyLink, bind_host
 
 
 def host_port(text: str, what: str) -> tuple[str, int]:
-    """``HOST:PORT`` (or ``socket://HOST:PORT``) -> (host, port); port 0 picks a free one."""
+    """``HOST:PORT`` (or ``socket://HOST:PORT``, ``[::1]:PORT``) -> (host, port); port 0
+    picks a free one."""
     text = text.removeprefix("socket://")
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit() or int(port) > 65535:
@@ -30,8 +35,11 @@ class SimServers:
     """Protocol servers for one simulated instrument (all bind 127.0.0.1 unless told)."""
 
     def __init__(self, instrument: SimInstrument, faults: FaultConfig | None = None,
-                 baud: int = 115200, pacing: bool = True, unit: int = 1) -> None:
+                 baud: int = 115200, pacing: bool = True, unit: int = 1,
+                 allow_remote: bool = False) -> None:
         self.inst = instrument
+        self.allow_remote = allow_remote
+        self.warnings: list[str] = []
         self.faults = faults
         self.baud = baud
         self.pacing = pacing
@@ -47,7 +55,12 @@ class SimServers:
         if where == "pty":
             link: PtyLink | TcpLink | TtyLink = PtyLink()
         elif where.startswith("socket://"):
-            link = TcpLink(*host_port(where, "serial endpoint"))
+            host, port = self._bind(where, "serial endpoint")
+            try:
+                link = TcpLink(host, port)
+            except OSError as exc:
+                raise BadInput(f"serial endpoint {where}: cannot listen on {host}:{port} "
+                               f"({exc.strerror or exc})") from None
         elif where.startswith("/"):
             link = TtyLink(where)
         else:
@@ -59,6 +72,14 @@ class SimServers:
         self.endpoints.append(f"serial: {srv.endpoint}")
         return srv.endpoint
 
+    def _bind(self, where: str, what: str) -> tuple[str, int]:
+        """(host, port) of a TCP endpoint, checked by the loopback rule."""
+        host, port = host_port(where, what)
+        host, warning = bind_host(host, f"{what} {where}", self.allow_remote)
+        if warning:
+            self.warnings.append(warning)
+        return host, port
+
     @property
     def modbus(self) -> ModbusSimServer:
         if self._modbus is None:
@@ -67,9 +88,11 @@ class SimServers:
 
     def add_modbus_tcp(self, where: str = "127.0.0.1:0") -> str:
         """Modbus TCP on HOST:PORT; returns ``HOST:PORT`` as bound."""
-        host, port = self.modbus.add_tcp(*host_port(where, "modbus-tcp endpoint"), unit=self.unit)
-        self.endpoints.append(f"modbus-tcp: {host}:{port}")
-        return f"{host}:{port}"
+        host, port = self.modbus.add_tcp(*self._bind(where, "modbus-tcp endpoint"),
+                                         unit=self.unit)
+        bound = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        self.endpoints.append(f"modbus-tcp: {bound}")
+        return bound
 
     def add_modbus_rtu(self, where: str = "pty") -> str:
         """Modbus RTU on ``pty``, ``socket://HOST:PORT`` or a tty path; returns what clients
@@ -80,7 +103,7 @@ class SimServers:
             self.modbus.add_rtu(pair.server_path, baud=self.baud, unit=self.unit)
             endpoint = pair.client_path
         elif where.startswith("socket://"):
-            host, port = host_port(where, "modbus-rtu endpoint")
+            host, port = self._bind(where, "modbus-rtu endpoint")
             endpoint = self.modbus.add_rtu(f"socket://{host}:{port}", unit=self.unit)
         elif where.startswith("/"):
             endpoint = self.modbus.add_rtu(where, baud=self.baud, unit=self.unit)

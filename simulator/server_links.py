@@ -1,13 +1,21 @@
-"""Byte links the serial protocol server talks over: a pseudo-terminal or a TCP port.
+"""Byte links the serial protocol server talks over (a pseudo-terminal or a TCP port), and the
+two exposure rules every protocol server of the simulator follows (docs/simulator.md):
 
-Both bind locally (127.0.0.1 by default), never block longer than asked, and release their
-file descriptors and ports on :meth:`close`. ``drop_connection`` is the transport fault
-"disconnect": the TCP connection is closed; on a pseudo-terminal the line goes dead
-(everything in and out is lost) for ``dead_s`` seconds (default 0.1), as when a cable is pulled.
+- :func:`bind_host`: servers bind to loopback; any other address needs ``allow_remote`` and
+  comes with a warning;
+- :class:`Controller`: one controlling client per endpoint (the serial TCP link refuses a
+  second connection while one is connected; the Modbus server refuses commands from a second
+  connection while a motion of the first runs).
+
+Links never block longer than asked and release their file descriptors and ports on
+:meth:`close`. ``drop_connection`` is the transport fault "disconnect": the TCP connection is
+closed; on a pseudo-terminal the line goes dead (everything in and out is lost) for
+``dead_s`` seconds (default 0.1), as when a cable is pulled.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import pty
 import select
@@ -17,9 +25,64 @@ import threading
 import time
 import tty
 
+from toothscan.drivers import serial_codec as sc
 from toothscan.geometry.errors import BadInput
 
 WRITE_WAIT_S = 1.0  # a peer that reads nothing for this long loses what we write
+E_CONTROLLED = 5
+"""Serial error code a second TCP client gets (with tag 00000) before its connection closes."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an address or ``localhost``) is this machine's loopback."""
+    host = host.strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def bind_host(host: str, what: str, allow_remote: bool = False) -> tuple[str, str | None]:
+    """The host to bind ``what`` to (brackets of an IPv6 address removed) and a warning for a
+    non-loopback one; BadInput for a non-loopback host unless ``allow_remote``."""
+    bare = host.strip("[]")
+    if is_loopback(bare):
+        return bare, None
+    if not allow_remote:
+        raise BadInput(f"{what}: {host or '(every interface)'} is not a loopback address; "
+                       "servers bind to loopback (127.0.0.1, ::1) unless --allow-remote is "
+                       "given")
+    return bare, (f"warning: {what} listens on {host or 'every interface'}: any machine that "
+                  "reaches it can move the instrument")
+
+
+class Controller:
+    """One controlling client per endpoint: :meth:`claim` gives control to a client when
+    nobody holds it (or it holds it already); :meth:`release` gives it up. Clients are any
+    hashable objects (a connection, a handler)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.holder: object | None = None
+
+    def claim(self, client: object) -> bool:
+        with self._lock:
+            if self.holder is None or self.holder is client:
+                self.holder = client
+                return True
+            return False
+
+    def release(self, client: object) -> None:
+        with self._lock:
+            if self.holder is client:
+                self.holder = None
+
+    def refuses(self, client: object) -> bool:
+        """Whether another client holds control."""
+        holder = self.holder
+        return holder is not None and holder is not client
 
 
 class FdLink:
@@ -106,6 +169,12 @@ class TtyLink(FdLink):
         super().__init__(fd, path, dead_s=dead_s)
 
 
+def refusal_frame() -> bytes:
+    """``00000 ! Error(5,"another client controls this endpoint")`` as a frame."""
+    return sc.encode_frame(0, sc.call("! Error", E_CONTROLLED,
+                                      "another client controls this endpoint"))
+
+
 class PtyPair:
     """Two pseudo-terminals joined back to back (as socat does): a server opens ``server_path``
     and a client ``client_path`` (used for Modbus RTU on a pseudo-terminal)."""
@@ -145,11 +214,15 @@ class PtyPair:
 
 
 class TcpLink:
-    """A TCP listener serving one client at a time; a new client replaces the old one."""
+    """A TCP listener serving one client at a time: a second client, while one is connected,
+    gets ``00000 ! Error(5,...)`` and its connection is closed (:class:`Controller`)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
-        self._listener = socket.create_server((host, port))
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._listener = socket.create_server((host, port), family=family)
         self._listener.setblocking(False)
+        self.controller = Controller()
+        self.refused = 0
         self.host, self.port = self._listener.getsockname()[:2]
         self._conn: socket.socket | None = None
         self._lock = threading.Lock()
@@ -157,7 +230,8 @@ class TcpLink:
 
     @property
     def endpoint(self) -> str:
-        return f"socket://{self.host}:{self.port}"
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"socket://{host}:{self.port}"
 
     def read(self, timeout: float) -> bytes:
         if self._closed:
@@ -168,16 +242,7 @@ class TcpLink:
         except (OSError, ValueError):
             return b""
         if self._listener in ready:
-            try:
-                conn, _ = self._listener.accept()
-            except OSError:
-                return b""
-            conn.settimeout(WRITE_WAIT_S)
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            with self._lock:
-                old, self._conn = self._conn, conn
-            if old:
-                old.close()
+            self._accept()
             return b""
         conn = self._conn
         if conn is None or conn not in ready:
@@ -189,6 +254,24 @@ class TcpLink:
         if not data:
             self._drop(conn)
         return data
+
+    def _accept(self) -> None:
+        try:
+            conn, _ = self._listener.accept()
+        except OSError:
+            return
+        conn.settimeout(WRITE_WAIT_S)
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if not self.controller.claim(conn):
+            self.refused += 1
+            try:
+                conn.sendall(refusal_frame())
+            except OSError:
+                pass
+            conn.close()
+            return
+        with self._lock:
+            self._conn = conn
 
     def write(self, data: bytes) -> None:
         conn = self._conn
@@ -203,6 +286,7 @@ class TcpLink:
         with self._lock:
             if self._conn is conn:
                 self._conn = None
+        self.controller.release(conn)
         try:
             conn.shutdown(socket.SHUT_RDWR)
         except OSError:

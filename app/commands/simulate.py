@@ -39,11 +39,14 @@ from toothscan.geometry.errors import BadInput
               help="Fault rates, e.g. corrupt=1e-3,drop=1e-3,delay=1e-3,delay_s=0.2.")
 @click.option("--accel", default=1.0, show_default=True, type=click.FloatRange(0.0),
               help="Timing: 1 real time, larger faster, 0 no delays.")
+@click.option("--allow-remote", is_flag=True,
+              help="Allow TCP endpoints on addresses other than loopback (with a warning).")
 def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um: float,
              probe_radius: float, serial: tuple[str, ...], modbus_tcp: tuple[str, ...],
              modbus_rtu: tuple[str, ...], unit: int, baud: int, no_pacing: bool, faults: str,
-             accel: float) -> None:
-    """Serve a simulated instrument; print one endpoint per line; stop on SIGINT or SIGTERM."""
+             accel: float, allow_remote: bool) -> None:
+    """Serve a simulated instrument; print one endpoint per line; stop on SIGINT, SIGTERM or
+    SIGHUP. TCP endpoints bind loopback unless --allow-remote."""
     from toothscan.simulator.faults import FaultConfig
     from toothscan.simulator.instrument import SimInstrument, Timing
     from toothscan.simulator.serve import SimServers
@@ -55,8 +58,10 @@ def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um:
                          noise_um=noise_um, probe_radius=probe_radius, member=member,
                          faults=config, timing=Timing(accel=accel or None))
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    servers = SimServers(inst, faults=config, baud=baud, pacing=not no_pacing, unit=unit)
+    previous = {s: signal.signal(s, lambda *_: stop.set())
+                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    servers = SimServers(inst, faults=config, baud=baud, pacing=not no_pacing, unit=unit,
+                         allow_remote=allow_remote)
     try:
         for where in serial:
             servers.add_serial(where)
@@ -64,6 +69,8 @@ def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um:
             servers.add_modbus_tcp(where)
         for where in modbus_rtu:
             servers.add_modbus_rtu(where)
+        for warning in servers.warnings:
+            click.echo(f"toothscan: {warning}", err=True)
         for line in servers.endpoints:
             click.echo(line)
         click.echo(f"serving {inst.identify().model} seed {seed} ({scenario}); "

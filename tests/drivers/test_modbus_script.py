@@ -198,11 +198,25 @@ def test_probe_point_returns_the_point_registers():
 
 
 def test_abort_writes_the_abort_command():
-    script = [CONNECT, (pdu_write(0, [mm.CMD_ABORT, 42]), pdu_write_ok(0, 2)),
-              (STATUS, pdu_regs(4, status_regs(token=42, result=2)))]
+    """ABORT takes no token register (the aborted command keeps its own): the driver writes
+    it and does not wait for register 130 to show the ABORT's token."""
+    script = [CONNECT, (pdu_write(0, [mm.CMD_ABORT, 42]), pdu_write_ok(0, 2))]
     with expected_protocol(script) as inst:
         inst.connect()
         inst.abort()
+
+
+def test_connect_aborts_a_motion_left_running_by_an_earlier_session():
+    """A scan whose host was killed still runs (busy bit 1 of register 101): connecting
+    aborts it and waits until the instrument is free, then reports it."""
+    busy = status_regs(homed=3, token=41, result=1)
+    script = [(STATUS, pdu_regs(4, busy)),
+              (pdu_write(0, [mm.CMD_ABORT, 42]), pdu_write_ok(0, 2)),
+              (STATUS, pdu_regs(4, busy)),
+              (STATUS, pdu_regs(4, status_regs(token=41, result=3, error=8)))]
+    with expected_protocol(script) as inst:
+        inst.connect()
+    assert [e.kind for e in inst.events] == ["busy"]
 
 
 def _scan_script(records: list[int], state_after: int = 3) -> list:

@@ -48,8 +48,9 @@ def test_fault_run_loses_duplicates_and_corrupts_nothing(where, make_sim, server
     endpoint = srv.add_serial(where)
     url = f"serial://{endpoint}" if where == "pty" else endpoint
     events = []
-    with open_instrument(url + "?timeout=0.25&retries=8", backoff=0.01) as inst:
-        inst.fault_listener = events.append
+    inst = open_instrument(url + "?timeout=0.25&retries=8", backoff=0.01)
+    inst.fault_listener = events.append  # from the connect on: every disconnect is seen
+    with inst:
         inst.home()
         run_lines(inst, sim, range(8))
     assert sim.faults.fired["disconnect"] >= 4
