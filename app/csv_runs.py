@@ -68,7 +68,7 @@ def import_csv(store: RunStore, path: str | Path, probe_radius: float, operator:
                               np.arange(len(rows), dtype=np.int64),
                               "index": table.index[rows].astype(np.int32),
                               "xyz": table.xyz[rows]})
-            store("line_end", {**key, "n_samples": line.n_targets, "time": now})
+            store("line_end", {**key, "n_samples": len(rows), "time": now})
         store("stop", {"run_id": run_id, "exit_status": "success",
                        "reason": f"imported from {Path(path).name}", "time": now,
                        "n_lines": len(lines), "n_samples": len(table)})
@@ -92,12 +92,13 @@ def _lines(table: PointsTable) -> list[tuple[StoredLine, np.ndarray]]:
         scan_of_table(_subset(table, rows), min_lines=1)
         for k in ks:
             r = np.arange(bounds[k], bounds[k + 1])
+            n_targets = int(table.index[r].max()) + 1  # targets 0..max; unmeasured ones too
             normals = None
             if table.normals is not None:
-                normals = np.zeros((int(table.index[r].max()) + 1, 3))
+                normals = np.zeros((n_targets, 3))
                 normals[table.index[r]] = table.normals[r]
-            lines.append((StoredLine(int(table.line[r[0]]), tooth_k, flank_k, len(r), normals),
-                          r))
+            lines.append((StoredLine(int(table.line[r[0]]), tooth_k, flank_k, n_targets,
+                                     normals), r))
     lines.sort(key=lambda item: item[1][0])
     return lines
 

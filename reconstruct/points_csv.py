@@ -16,12 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from toothscan.geometry.errors import BadInput
-from toothscan.geometry.files import atomic_write
+from toothscan.geometry.files import MAX_IMPORT_BYTES, atomic_write, check_input
+from toothscan.geometry.limits import MAX_LINE_ID, MAX_LINE_TARGETS, MAX_TEETH
 
 REQUIRED = ("line", "index", "x", "y", "z")
 NORMALS = ("nx", "ny", "nz")
 EXTRA = ("seq", "tooth", "flank")
 INTEGER = ("line", "index", "seq", "tooth")
+RANGES = {"line": (0, MAX_LINE_ID), "index": (0, MAX_LINE_TARGETS - 1),
+          "seq": (0, (1 << 63) - 1), "tooth": (0, MAX_TEETH - 1)}
 FLANKS = ("concave", "convex", "")
 
 
@@ -48,8 +51,9 @@ class PointsTable:
 def read_points_table(path: str | Path) -> PointsTable:
     """Read and check every cell of a points CSV; BadInput ``FILE:ROW:COLUMN: what``."""
     name = str(path)
+    _check_text(check_input(path, "points CSV", MAX_IMPORT_BYTES), name)
     try:
-        handle = Path(path).open(newline="", encoding="utf-8")
+        handle = Path(path).open(newline="", encoding="utf-8-sig")  # a BOM is allowed
     except OSError as exc:
         raise BadInput(f"{name}: cannot read ({exc.strerror})") from None
     with handle:
@@ -79,7 +83,22 @@ def read_points_table(path: str | Path) -> PointsTable:
     return _table(cells, np.asarray(rows), col, name)
 
 
+def _check_text(path: Path, name: str) -> None:
+    """BadInput for a file that is UTF-16/32 or binary (a clearer line than a decode error)."""
+    with path.open("rb") as fh:
+        head = fh.read(4096)
+    if head.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise BadInput(f"{name}: is UTF-16 text; save it as UTF-8 (comma-separated)")
+    if b"\x00" in head:
+        raise BadInput(f"{name}: is not a text file (it holds NUL bytes)")
+
+
 def _columns(header: list[str], name: str) -> dict[str, int]:
+    if len(header) == 1 and ";" in header[0] and "line" in header[0]:
+        raise BadInput(f"{name}:1:1: columns are separated by ';': expected ',' "
+                       f"(header {','.join(REQUIRED)},...)")
+    if len(header) == 1 and "\t" in header[0]:
+        raise BadInput(f"{name}:1:1: columns are separated by tabs: expected ','")
     missing = [c for c in REQUIRED if c not in header]
     if missing:
         raise BadInput(f"{name}:1:1: missing column {missing[0]!r} (need {','.join(REQUIRED)})")
@@ -114,14 +133,20 @@ def _table(cells: list[list[str]], rows: np.ndarray, col: dict[str, int],
 
 
 def _number(cell: str, name: str, row: int, column: int, what: str, integer: bool) -> float:
-    """A float cell, or an integer cell (also written as an integral float, e.g. ``3.0``)."""
+    """A float cell, or an integer cell (also written as an integral float, e.g. ``3.0``) in
+    the range of its column."""
     text = cell.strip()
     where = f"{name}:{row}:{column}: {what}"
     if integer:
         try:
-            return int(text)
+            value = int(text)
         except ValueError:
             pass
+        else:
+            lo, hi = RANGES[what]
+            if not lo <= value <= hi:
+                raise BadInput(f"{where} {text[:30]!r} is outside {lo}..{hi}")
+            return value
     try:
         value = float(text)
     except ValueError:
@@ -131,7 +156,12 @@ def _number(cell: str, name: str, row: int, column: int, what: str, integer: boo
         raise BadInput(f"{where} is not a finite number ({text!r})")
     if integer and not value.is_integer():
         raise BadInput(f"{where} must be an integer ({text!r})")
-    return int(value) if integer else value
+    if integer:
+        lo, hi = RANGES[what]
+        if not lo <= value <= hi or abs(value) >= 2**53:
+            raise BadInput(f"{where} {text[:30]!r} is outside {lo}..{hi} (or not exact)")
+        return int(value)
+    return value
 
 
 def write_points_csv(path: str | Path, table: PointsTable) -> int:
@@ -147,6 +177,11 @@ def write_points_csv(path: str | Path, table: PointsTable) -> int:
         if value is not None:
             columns.append(key)
             cols.append([str(v) for v in value.tolist()])
+    if table.flank is not None:  # the one text column: never a formula for a spreadsheet
+        bad = ~np.isin(table.flank, FLANKS)
+        if bad.any():
+            raise BadInput(f"flank {str(table.flank[np.argmax(bad)])[:40]!r} is not concave or "
+                           "convex: not written")
     with atomic_write(path, "points CSV", newline="") as fh:
         out = csv.writer(fh, lineterminator="\n")
         out.writerow(columns)

@@ -109,7 +109,7 @@ class Scan:
                 raise BadInput(
                     f"{self.where(p, 6)}: normal is not a unit vector (|n| = {norm[p]:g})")
         lid = self.line_ids
-        seen = np.diff(lid.astype(float)) <= 0
+        seen = np.diff(lid.astype(np.int64)) <= 0
         if seen.any():
             k = int(np.argmax(seen)) + 1
             raise BadInput(
@@ -126,7 +126,7 @@ class Scan:
                 f"at least {MIN_POINTS} needed"
             )
         line_pos = self.line_of_point()
-        step = np.diff(self.index.astype(float))
+        step = np.diff(self.index.astype(np.int64))
         same_line = line_pos[1:] == line_pos[:-1]
         bad = same_line & (step <= 0)
         if bad.any():

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import sqlite3
 import struct
 import threading
@@ -132,18 +133,34 @@ class Database:
             raise ValueError(f"synchronous={synchronous!r}: expected 'NORMAL' or 'FULL'")
         self.lock = threading.RLock()
         self.lock_timeout = lock_timeout
+        self.read_only = False
+        try:
+            self._open(create, synchronous)
+        except BadInput:
+            if os.access(self.path.parent, os.W_OK):
+                raise
+            if create:
+                raise BadInput(f"{self.path}: its directory cannot be written (a read-only file "
+                               "system?): a run cannot be recorded there") from None
+            self.read_only = True  # a store on read-only media: read it as it is
+            self._open(create, synchronous, "?mode=ro&immutable=1")
+        protect(self.path)
+
+    def _open(self, create: bool, synchronous: str, read_only: str = "") -> None:
         with self.errors():
-            self.conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
-                                        timeout=BUSY_TIMEOUT_S)
+            target = f"{self.path.resolve().as_uri()}{read_only}" if read_only else self.path
+            self.conn = sqlite3.connect(target, isolation_level=None, check_same_thread=False,
+                                        timeout=BUSY_TIMEOUT_S, uri=bool(read_only))
         try:
             with self.errors():
-                self._retry_busy(lambda: self.conn.execute("PRAGMA journal_mode=WAL"))
+                if not read_only:
+                    self._retry_busy(lambda: self.conn.execute("PRAGMA journal_mode=WAL"))
                 self._check_or_create(create)
-                self.conn.execute(f"PRAGMA synchronous={synchronous}")
+                if not read_only:
+                    self.conn.execute(f"PRAGMA synchronous={synchronous}")
         except BadInput:
             self.conn.close()
             raise
-        protect(self.path)
 
     @contextmanager
     def errors(self) -> Iterator[None]:
@@ -151,7 +168,13 @@ class Database:
         try:
             yield
         except sqlite3.DatabaseError as exc:
-            raise BadInput(f"{self.path}: not a usable toothscan run store ({exc})") from None
+            text = str(exc)
+            if "readonly" in text or "read-only" in text:
+                raise BadInput(f"{self.path}: the run store is read-only here: a run cannot be "
+                               f"recorded in it ({text})") from None
+            if "disk is full" in text or "disk I/O" in text:
+                raise BadInput(f"{self.path}: cannot write the run store ({text})") from None
+            raise BadInput(f"{self.path}: not a usable toothscan run store ({text})") from None
 
     def _retry_busy(self, fn: Callable[[], Any]) -> Any:
         """``fn()``, retried while SQLite reports the database locked, up to lock_timeout."""
