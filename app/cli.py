@@ -61,16 +61,21 @@ def cli() -> None:
 
 
 def run(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit code. BadInput is one line on stderr and exit
-    code 2, an abort 130; a command's own ``SystemExit`` gives its code."""
+    """Run the command line; returns the exit code. BadInput (and an OSError no command
+    caught) is one line on stderr and exit code 2, an abort 130; a command's own
+    ``SystemExit`` gives its code."""
     try:
         cli.main(args=argv, prog_name="toothscan", standalone_mode=False)
     except BadInput as exc:
         click.echo(f"toothscan: error: {exc}", err=True)
         return 2
-    except click.exceptions.Abort:
+    except (click.exceptions.Abort, KeyboardInterrupt):
         click.echo("toothscan: aborted", err=True)
         return 130
+    except OSError as exc:  # a file the commands did not check (each names its own first)
+        where = f"{exc.filename}: " if exc.filename else ""
+        click.echo(f"toothscan: error: {where}{exc.strerror or exc}", err=True)
+        return 2
     except click.ClickException as exc:
         exc.show()
         return 2 if exc.exit_code in (1, 2) else exc.exit_code
