@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import warnings
 
 import click
 
@@ -65,7 +66,11 @@ def run(argv: list[str] | None = None) -> int:
     caught) is one line on stderr and exit code 2, an abort 130; a command's own
     ``SystemExit`` gives its code."""
     try:
-        cli.main(args=argv, prog_name="toothscan", standalone_mode=False)
+        with warnings.catch_warnings():
+            # numpy's floating-point warnings are not messages for the user: every command
+            # checks its inputs and results and says in one line what is wrong
+            warnings.simplefilter("ignore", RuntimeWarning)
+            cli.main(args=argv, prog_name="toothscan", standalone_mode=False)
     except BadInput as exc:
         click.echo(f"toothscan: error: {exc}", err=True)
         return 2
@@ -76,8 +81,12 @@ def run(argv: list[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         click.echo(f"toothscan: error: {where}{exc.strerror or exc}", err=True)
         return 2
+    except click.UsageError as exc:  # one line, like every other bad input
+        command = exc.ctx.command_path if exc.ctx is not None else "toothscan"
+        click.echo(f"toothscan: error: {exc.format_message()} (see {command} --help)", err=True)
+        return 2
     except click.ClickException as exc:
-        exc.show()
+        click.echo(f"toothscan: error: {exc.format_message()}", err=True)
         return 2 if exc.exit_code in (1, 2) else exc.exit_code
     except click.exceptions.Exit as exc:
         return exc.exit_code

@@ -23,6 +23,8 @@ MEMBERS = ("gear", "pinion")
 SIDES = ("concave", "convex")
 HANDS = ("right", "left")
 METHODS = ("formate", "generated")
+MAX_MM = 10000.0
+"""Lengths of a design are below 10 m in size."""
 SHAFT_ANGLE_DEG = (10.0, 170.0)
 """Shaft angles a hypoid or bevel pair may have, degrees (open interval)."""
 
@@ -129,29 +131,29 @@ class Design:
 # --- key tables: file key, field, kind, constraint --------------------------------------
 
 _BLANK_KEYS: list[tuple[str, str, str, tuple[float, float] | None]] = [
-    ("face_width_mm", "face_width", "mm", (0.0, math.inf)),
+    ("face_width_mm", "face_width", "mm", (0.0, MAX_MM)),
     ("pitch_angle_deg", "pitch_angle", "deg", (0.0, 180.0)),
     ("face_angle_deg", "face_angle", "deg", (0.0, 180.0)),
     ("root_angle_deg", "root_angle", "deg", (-90.0, 180.0)),
-    ("pitch_apex_beyond_crossing_mm", "pitch_apex", "mm", None),
-    ("face_apex_beyond_crossing_mm", "face_apex", "mm", None),
-    ("root_apex_beyond_crossing_mm", "root_apex", "mm", None),
-    ("outer_cone_distance_mm", "outer_cone_distance", "mm", (0.0, math.inf)),
+    ("pitch_apex_beyond_crossing_mm", "pitch_apex", "mm", (-MAX_MM, MAX_MM)),
+    ("face_apex_beyond_crossing_mm", "face_apex", "mm", (-MAX_MM, MAX_MM)),
+    ("root_apex_beyond_crossing_mm", "root_apex", "mm", (-MAX_MM, MAX_MM)),
+    ("outer_cone_distance_mm", "outer_cone_distance", "mm", (0.0, MAX_MM)),
     ("mean_spiral_angle_deg", "mean_spiral_angle", "deg", (0.0, 70.0)),
 ]
 
 _SETTINGS_KEYS: list[tuple[str, str, str, tuple[float, float] | None, bool]] = [
-    ("cutter_point_radius_mm", "cutter_point_radius", "mm", (0.0, math.inf), True),
+    ("cutter_point_radius_mm", "cutter_point_radius", "mm", (0.0, MAX_MM), True),
     ("blade_angle_deg", "blade_angle", "deg", (0.0, 60.0), True),
-    ("radial_setting_mm", "radial_setting", "mm", (0.0, math.inf), True),
+    ("radial_setting_mm", "radial_setting", "mm", (0.0, MAX_MM), True),
     ("cradle_angle_deg", "cradle_angle", "deg", (-360.0, 360.0), True),
     ("machine_root_angle_deg", "machine_root_angle", "deg", (-90.0, 90.0), True),
     ("tilt_deg", "tilt", "deg", (-45.0, 45.0), False),
     ("swivel_deg", "swivel", "deg", (-360.0, 360.0), False),
-    ("machine_center_to_back_mm", "machine_center_to_back", "mm", None, False),
-    ("sliding_base_mm", "sliding_base", "mm", None, False),
-    ("blank_offset_mm", "blank_offset", "mm", None, False),
-    ("blade_length_mm", "blade_length", "mm", (0.0, math.inf), False),
+    ("machine_center_to_back_mm", "machine_center_to_back", "mm", (-MAX_MM, MAX_MM), False),
+    ("sliding_base_mm", "sliding_base", "mm", (-MAX_MM, MAX_MM), False),
+    ("blank_offset_mm", "blank_offset", "mm", (-MAX_MM, MAX_MM), False),
+    ("blade_length_mm", "blade_length", "mm", (0.0, MAX_MM), False),
 ]
 
 _ROLL_KEYS = ("ratio_of_roll_cradle_per_work", "ratio_of_roll_work_per_cradle")
@@ -239,9 +241,9 @@ def _parse_blank(r: _Reader, data: dict[str, Any], name: str) -> Blank:
         v = r.number(data, key, p, bounds)
         values[attr] = math.radians(v) if kind == "deg" else v
     if "outer_pitch_diameter_mm" in data:
-        diameter = r.number(data, "outer_pitch_diameter_mm", p, (0.0, math.inf))
+        diameter = r.number(data, "outer_pitch_diameter_mm", p, (0.0, 2 * MAX_MM))
     elif "module_mm" in data:
-        diameter = r.number(data, "module_mm", p, (0.0, math.inf)) * teeth
+        diameter = r.number(data, "module_mm", p, (0.0, MAX_MM)) * teeth
     else:
         raise BadInput(f"{r.source}: missing key {p}outer_pitch_diameter_mm (or {p}module_mm)")
     blank = Blank(teeth=teeth, hand=hand, outer_pitch_diameter=diameter, method=method, **values)
@@ -287,7 +289,7 @@ def _parse_settings(r: _Reader, data: dict[str, Any], prefix: str, method: str) 
             raise BadInput(
                 f"{r.source}: {prefix}: give one of {', '.join(_ROLL_KEYS)}, not both"
             )
-        ratio = r.number(data, given[0], prefix, (0.0, math.inf))
+        ratio = r.number(data, given[0], prefix, (0.0, 100.0))
         values["ratio_of_roll"] = ratio if given[0] == _ROLL_KEYS[0] else 1.0 / ratio
     return Settings(**values)
 
@@ -395,8 +397,8 @@ def parse_cutter(data: dict[str, Any], member: str, source: str) -> Cutter:
     table = r.table(r.table(data, member), "cutter", f"{member}.")
     p = f"{member}.cutter."
     return Cutter(
-        mean_radius=r.number(table, "mean_radius_mm", p, (0.0, math.inf)),
-        point_width=r.number(table, "point_width_mm", p, (0.0, math.inf)),
+        mean_radius=r.number(table, "mean_radius_mm", p, (0.0, MAX_MM)),
+        point_width=r.number(table, "point_width_mm", p, (0.0, MAX_MM)),
         concave_blade_angle=math.radians(r.number(table, "concave_blade_angle_deg", p, (0, 60))),
         convex_blade_angle=math.radians(r.number(table, "convex_blade_angle_deg", p, (0, 60))),
     )

@@ -74,6 +74,10 @@ def check_output(path: str | Path, what: str = "output") -> Path:
         p = Path(_real(p))
     if _real(p) in _PROTECTED:
         raise BadInput(f"{p}: is an open run store: refusing to write the {what} over it")
+    for suffix in ("-wal", "-shm", "-journal"):
+        if p.name.endswith(suffix) and is_sqlite(p.with_name(p.name[: -len(suffix)])):
+            raise BadInput(f"{p}: belongs to the SQLite database next to it: refusing to "
+                           f"write the {what} there")
     if p.exists():
         if p.is_dir():
             raise BadInput(f"{p}: is a directory, expected a file for the {what}")

@@ -16,11 +16,10 @@ def instrument(url: str, action: str) -> None:
     URL: serial:///dev/ttyUSB0?baud=115200, socket://HOST:PORT, modbus+tcp://HOST:PORT?unit=1,
     modbus+rtu:///dev/ttyUSB1?baud=115200, modbus+rtu://socket://HOST:PORT or sim://?...
     """
-    from toothscan.instruments import open_instrument
+    from toothscan.instruments import connect_instrument
 
-    inst = open_instrument(url)
+    inst = connect_instrument(url)  # BadInput (exit 2) if it cannot be reached
     try:
-        inst.connect()
         if action == "identify":
             for key, value in inst.identify().to_dict().items():
                 click.echo(f"{key}: {value}")

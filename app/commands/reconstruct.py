@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import output_dir
 
 
 @click.command()
@@ -44,6 +45,7 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
         raise BadInput(f"--probe-radius {probe_radius!r}: expected a number of mm >= 0")
     if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
         raise BadInput(f"--tolerance {tolerance!r}: expected a positive number of µm")
+    output_dir(output)
     scan = read_points_csv(points_csv)
     val = read_points_csv(validation, min_lines=1) if validation is not None else None
     nominal = None

@@ -6,6 +6,7 @@ import click
 
 from toothscan.acquisition.store import RunStore
 from toothscan.commands._stored import stored_run_options
+from toothscan.geometry.files import output_dir
 from toothscan.rebuild import rebuild
 from toothscan.report import write_report
 
@@ -15,6 +16,7 @@ from toothscan.report import write_report
 def report(run: str, db: str, output: str, design_path: str | None, tooth: int | None,
            flank: str | None) -> None:
     """Rebuild a stored run offline and write its report."""
+    output_dir(output)
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)
     files = write_report(built.result, output, built=built)

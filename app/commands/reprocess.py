@@ -8,6 +8,7 @@ import click
 
 from toothscan.acquisition.store import RunStore
 from toothscan.commands._stored import stored_run_options
+from toothscan.geometry.files import output_dir
 from toothscan.rebuild import rebuild
 
 
@@ -18,6 +19,7 @@ def reprocess(run: str, db: str, output: str, design_path: str | None, tooth: in
     """Rebuild the model of a stored run from its documents (the live path, offline)."""
     from toothscan.report import write_report
 
+    output_dir(output)
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)
     result = built.result

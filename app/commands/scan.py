@@ -10,6 +10,7 @@ from toothscan.acquisition.engine import RunResult
 from toothscan.acquisition.resume import ResumeState
 from toothscan.acquisition.store import RunStore
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import check_output
 from toothscan.geometry.plan import ScanPlan
 from toothscan.instruments import connect_instrument
 from toothscan.run import run_scan, select_tooth
@@ -36,6 +37,8 @@ def scan(plan_path: str, url: str, db: str, part: str | None, tooth: int | None,
         plan = select_tooth(plan, tooth)
     with RunStore(db) as store:
         store.check_writable()
+        if jsonl is not None:
+            check_output(jsonl, "JSONL file")
         instrument = connect_instrument(url)
         try:
             result = run_scan(plan, instrument, store, jsonl=jsonl, operator=operator,
@@ -61,6 +64,8 @@ def resume(run: str, url: str, db: str, jsonl: str | None) -> None:
                            " nothing to resume")
         info = store.run(run_id)
         store.check_writable()
+        if jsonl is not None:
+            check_output(jsonl, "JSONL file")
         if info["plan"] is None:
             raise BadInput(f"run {run_id} was imported without a plan: it cannot be resumed")
         plan = ScanPlan.from_dict(info["plan"], where=f"{db}:{run_id}.plan")

@@ -64,7 +64,7 @@ def test_shipped_examples_match_their_blank_files() -> None:
         (lambda r: r["gear"].__setitem__("face_width_mm", float("nan")),
          "gear.face_width_mm = nan: expected a finite number"),
         (lambda r: r["gear"].__setitem__("face_width_mm", -40.0),
-         "gear.face_width_mm = -40.0: expected a number > 0"),
+         "gear.face_width_mm = -40.0: expected a number between 0 and 10000"),
         (lambda r: r["gear"].__setitem__("root_angle_deg", 79.0),
          "inconsistent cone angles of the gear"),
         (lambda r: r["gear"].__setitem__("teeth", 0),
@@ -117,7 +117,8 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     [
         (lambda r: r["gear"].pop("root_angle_deg"), "missing key gear.root_angle_deg"),
         (lambda r: r["gear"].__setitem__("face_width_mm", float("nan")), "expected a finite"),
-        (lambda r: r["gear"].__setitem__("face_width_mm", -1.0), "expected a number > 0"),
+        (lambda r: r["gear"].__setitem__("face_width_mm", -1.0),
+         "expected a number between 0 and 10000"),
         (lambda r: r["gear"].__setitem__("face_angle_deg", 70.0), "inconsistent cone angles"),
         (lambda r: r["gear"]["convex"].__setitem__("radial_setting_mm", 900.0),
          "never reaches the blank"),
