@@ -22,6 +22,7 @@ from toothscan.acquisition.store import RunStore
 from toothscan.examples import DEFAULT_DESIGN as EXAMPLE_DESIGN
 from toothscan.examples import example
 from toothscan.geometry.design import load_design
+from toothscan.geometry.files import output_dir
 from toothscan.geometry.flank import nominal_flank
 from toothscan.geometry.planning import contact_line_plan
 from toothscan.instruments import connect_instrument
@@ -38,6 +39,10 @@ if TYPE_CHECKING:
 
 
 DEFAULT_DESIGN = str(example(EXAMPLE_DESIGN))
+
+
+class DemoFailed(Exception):
+    """The demo's scan did not give a model (the message says why)."""
 
 
 @dataclass
@@ -98,8 +103,7 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
     from toothscan.simulator.instrument import SimInstrument, Timing
     from toothscan.simulator.serve import SimServers
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out_dir)
     clock: dict[str, float] = {}
     t0 = time.perf_counter()
     design = load_design(DEFAULT_DESIGN)
@@ -141,7 +145,7 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
     say(f"run {run.run_id}: {run.exit_status}, {run.n_lines} lines, {run.n_samples} samples, "
         f"{run.n_faults} faults, {clock['scan_s']:.1f} s over the serial line")
     if live.result is None:
-        raise RuntimeError(f"run {run.run_id} ended {run.exit_status}: {run.reason}")
+        raise DemoFailed(f"run {run.run_id} ended {run.exit_status}: {run.reason}")
 
     t2 = time.perf_counter()
     with RunStore(db, create=False) as store:

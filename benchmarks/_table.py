@@ -7,6 +7,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from toothscan.geometry.files import write_text
+
 OUT = Path(__file__).resolve().parent / "out"
 
 
@@ -32,5 +34,5 @@ def write_table(name: str, title: str, header: list[str], rows: list[list[str]])
     text = "\n".join(lines) + "\n"
     print(text)
     OUT.mkdir(exist_ok=True)
-    (OUT / f"{name}.md").write_text(text)
+    write_text(OUT / f"{name}.md", text, "benchmark table")
     return text

@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from toothscan.acquisition.store import RunStore  # noqa: E402
 from toothscan.drivers.instrument import Identity, Instrument, SampleBatch, Status  # noqa: E402
 from toothscan.geometry.design import load_design  # noqa: E402
+from toothscan.geometry.files import write_text  # noqa: E402
 from toothscan.geometry.planning import contact_line_plan  # noqa: E402
 from toothscan.instruments import connect_instrument  # noqa: E402
 from toothscan.run import run_scan  # noqa: E402
@@ -210,7 +211,7 @@ def main() -> None:
     print(text)
     out = ROOT / "benchmarks" / "out" / "acquisition.md"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
+    write_text(out, text, "benchmark table")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ sys.path.insert(0, str(ROOT))
 
 from toothscan.geometry.derive import derive_design  # noqa: E402
 from toothscan.geometry.design import Design, load_design, parse_design, read_toml  # noqa: E402
+from toothscan.geometry.files import write_text  # noqa: E402
 from toothscan.geometry.flank import nominal_flank  # noqa: E402
 from toothscan.simulator.instrument import SimInstrument, Timing  # noqa: E402
 from toothscan.simulator.probe import touch  # noqa: E402
@@ -146,7 +147,7 @@ def main() -> None:
     text = "\n".join(lines)
     print(text)
     OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(text)
+    write_text(OUT, text, "benchmark table")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import numpy as np
 
 from toothscan.drivers import open_instrument
 from toothscan.geometry.design import load_design
+from toothscan.geometry.files import write_text
 from toothscan.geometry.flank import nominal_flank
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,7 +192,7 @@ def main() -> None:
     print(text)
     out = ROOT / "benchmarks" / "out"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "transport.md").write_text(text)
+    write_text(out / "transport.md", text, "benchmark table")
 
 
 if __name__ == "__main__":

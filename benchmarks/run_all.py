@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+from toothscan.geometry.files import write_text
+
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "out"
 TIMEOUT_S = 900
@@ -142,7 +144,7 @@ def main(names: list[str]) -> int:
              *status, "", "## Goals", "", *goals_table(), ""]
     for table in sorted(OUT.glob("*.md")):
         parts += [table.read_text(), ""]
-    (HERE / "RESULTS.md").write_text("\n".join(parts))
+    write_text(HERE / "RESULTS.md", "\n".join(parts), "benchmark results")
     print(f"wrote {HERE / 'RESULTS.md'}")
     return 0 if all("| ok |" in s for s in status) else 1
 

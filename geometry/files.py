@@ -97,14 +97,19 @@ def check_output(path: str | Path, what: str = "output") -> Path:
     return p
 
 
-def output_dir(path: str | Path, what: str = "output directory") -> Path:
+def output_dir(path: str | Path, what: str = "output directory", create: bool = True) -> Path:
     """The directory ``path``, created (with its parents) if missing; BadInput if it is a file
-    or cannot be created or written."""
+    or cannot be created or written. ``create=False`` only checks that it could be."""
     p = Path(path)
     if _real(p) in _PROTECTED or (p.is_file() and is_sqlite(p)):
         raise BadInput(f"{p}: is a run store, not a directory for the {what}")
     if p.exists() and not p.is_dir():
         raise BadInput(f"{p}: is a file, expected a directory for the {what}")
+    if not create:
+        ancestor = next(a for a in (p, *p.parents) if a.exists())
+        if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+            raise BadInput(f"{p}: {ancestor} is not a writable directory for the {what}")
+        return p
     try:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -291,20 +291,10 @@ def _parse_line(raw: Any, lwhere: str, flank: str, radius: float, n_teeth: int) 
     targets = _get(raw, "targets", lwhere)
     if not isinstance(targets, list) or not targets or len(targets) > MAX_LINE_TARGETS:
         raise BadInput(f"{lwhere}.targets: expected a list of 1..{MAX_LINE_TARGETS} targets")
-    cols: dict[str, list] = {"point": [], "normal": [], "probe_centre": [], "face": [],
-                             "profile": []}
-    for j, target in enumerate(targets):
-        twhere = f"{lwhere}.targets[{j}]"
-        for key in ("point", "probe_centre"):
-            cols[key].append(_vector(target, key, twhere, reach=True))
-        cols["normal"].append(_vector(target, "normal", twhere, unit=True))
-        for key in ("face", "profile"):
-            value = _number(target, key, twhere)
-            if not -1.5 <= value <= 1.5:
-                raise BadInput(f"{twhere}.{key} = {value!r}: expected a value in [-1, 1]")
-            cols[key].append(value)
-    points = np.array(cols["point"])
-    centres = np.array(cols["probe_centre"])
+    cols = _fast_columns(targets)
+    if cols is None:  # something is wrong: find the first target and key to name
+        cols = _checked_columns(targets, lwhere)
+    points, centres = cols["point"], cols["probe_centre"]
     offset = np.linalg.norm(centres - points, axis=1)
     bad = np.flatnonzero(np.abs(offset - radius) > 1e-6 * max(1.0, radius))
     if bad.size:
@@ -321,7 +311,52 @@ def _parse_line(raw: Any, lwhere: str, flank: str, radius: float, n_teeth: int) 
     role = raw.get("role", "measure")
     if role not in ROLES:
         raise BadInput(f"{lwhere}.role = {_short(role)}: expected 'measure' or 'validation'")
-    return ScanLine(id=line_id, points=points, normals=np.array(cols["normal"]),
-                    probe_centres=centres, face=np.array(cols["face"]),
-                    profile=np.array(cols["profile"]), psi=psi, tooth=tooth,
+    return ScanLine(id=line_id, points=points, normals=cols["normal"], probe_centres=centres,
+                    face=cols["face"], profile=cols["profile"], psi=psi, tooth=tooth,
                     flank=line_flank, role=role)
+
+
+_NUMBER_TYPES = {int, float}
+_VECTOR_KEYS = ("point", "normal", "probe_centre")
+
+
+def _fast_columns(targets: list[Any]) -> dict[str, np.ndarray] | None:
+    """The target columns of a well-formed line in one vectorized pass (a stored or generated
+    plan parses in milliseconds); None if anything is off (:func:`_checked_columns` then
+    names it)."""
+    try:
+        vectors = [t[key] for t in targets for key in _VECTOR_KEYS]
+        scalars = [t[key] for t in targets for key in ("face", "profile")]
+        if set(map(len, vectors)) != {3} or set(map(type, vectors)) != {list}:
+            return None
+        flat = [v for vec in vectors for v in vec]
+        if not set(map(type, flat + scalars)) <= _NUMBER_TYPES:  # no bool, no str
+            return None
+        a = np.c_[np.array(flat, dtype=float).reshape(-1, 9),
+                  np.array(scalars, dtype=float).reshape(-1, 2)]
+    except (TypeError, KeyError, ValueError, OverflowError):
+        return None
+    unit = np.abs(np.linalg.norm(a[:, 3:6], axis=1) - 1.0) <= 1e-6
+    if (len(a) == 0 or not np.isfinite(a).all() or not unit.all()
+            or np.abs(a[:, [0, 1, 2, 6, 7, 8]]).max() > MAX_COORD_MM
+            or np.abs(a[:, 9:]).max() > 1.5):
+        return None
+    return {"point": a[:, 0:3], "normal": a[:, 3:6], "probe_centre": a[:, 6:9],
+            "face": a[:, 9].copy(), "profile": a[:, 10].copy()}
+
+
+def _checked_columns(targets: list[Any], lwhere: str) -> dict[str, np.ndarray]:
+    """The target columns, checked one by one: BadInput names the first bad target and key."""
+    cols: dict[str, list] = {"point": [], "normal": [], "probe_centre": [], "face": [],
+                             "profile": []}
+    for j, target in enumerate(targets):
+        twhere = f"{lwhere}.targets[{j}]"
+        for key in ("point", "probe_centre"):
+            cols[key].append(_vector(target, key, twhere, reach=True))
+        cols["normal"].append(_vector(target, "normal", twhere, unit=True))
+        for key in ("face", "profile"):
+            value = _number(target, key, twhere)
+            if not -1.5 <= value <= 1.5:
+                raise BadInput(f"{twhere}.{key} = {value!r}: expected a value in [-1, 1]")
+            cols[key].append(value)
+    return {key: np.array(values, dtype=float) for key, values in cols.items()}

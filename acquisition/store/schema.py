@@ -150,7 +150,8 @@ class Database:
         with self.errors():
             target = f"{self.path.resolve().as_uri()}{read_only}" if read_only else self.path
             self.conn = sqlite3.connect(target, isolation_level=None, check_same_thread=False,
-                                        timeout=BUSY_TIMEOUT_S, uri=bool(read_only))
+                                        timeout=min(BUSY_TIMEOUT_S, self.lock_timeout),
+                                        uri=bool(read_only))
         try:
             with self.errors():
                 if not read_only:

@@ -37,11 +37,15 @@ def demo(output: Path, lines: int, points: int, validation_lines: int, scenario:
          accel: float) -> None:
     """Simulator on a pty and Modbus TCP, contact-line plan, serial scan with live
     reconstruction, SQLite store, offline reprocessing, report."""
-    from toothscan.demo import run_demo
+    from toothscan.demo import DemoFailed, run_demo
 
     console = Console(width=max(Console().width, 100))
-    res = run_demo(output, lines=lines, points=points, validation=validation_lines,
-                   scenario=scenario, seed=seed, accel=accel, say=console.print)
+    try:
+        res = run_demo(output, lines=lines, points=points, validation=validation_lines,
+                       scenario=scenario, seed=seed, accel=accel, say=console.print)
+    except DemoFailed as exc:
+        click.echo(f"toothscan: demo: {exc}", err=True)
+        raise SystemExit(1) from None
     same = "identical" if res.live_offline_max_diff <= 1e-9 else "DIFFERENT"
     console.print(f"offline reprocessing vs live model: {same} "
                   f"(max difference {res.live_offline_max_diff:.1e} mm)")

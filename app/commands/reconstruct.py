@@ -45,7 +45,7 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
         raise BadInput(f"--probe-radius {probe_radius!r}: expected a number of mm >= 0")
     if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
         raise BadInput(f"--tolerance {tolerance!r}: expected a positive number of µm")
-    output_dir(output)
+    output_dir(output, create=False)  # before the work
     scan = read_points_csv(points_csv)
     val = read_points_csv(validation, min_lines=1) if validation is not None else None
     nominal = None

@@ -16,7 +16,7 @@ from toothscan.report import write_report
 def report(run: str, db: str, output: str, design_path: str | None, tooth: int | None,
            flank: str | None) -> None:
     """Rebuild a stored run offline and write its report."""
-    output_dir(output)
+    output_dir(output, create=False)  # before the work
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)
     files = write_report(built.result, output, built=built)

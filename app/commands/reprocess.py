@@ -19,7 +19,7 @@ def reprocess(run: str, db: str, output: str, design_path: str | None, tooth: in
     """Rebuild the model of a stored run from its documents (the live path, offline)."""
     from toothscan.report import write_report
 
-    output_dir(output)
+    output_dir(output, create=False)  # before the work
     with RunStore(db, create=False) as store:
         built = rebuild(store, run, design_path, tooth, flank)
     result = built.result

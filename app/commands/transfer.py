@@ -78,9 +78,7 @@ def import_jsonl(store: RunStore, path: Path) -> str:
                 raise BadInput(f"{path}:{lineno}: {name} document before the start of its run")
             try:
                 store(name, doc)
-            except BadInput:
-                raise
-            except ValueError as exc:
+            except ValueError as exc:  # BadInput too (a plan that does not parse)
                 raise BadInput(f"{path}:{lineno}: {exc}") from None
     if not run_ids:
         raise BadInput(f"{path}: no documents")

@@ -238,8 +238,15 @@ JSONL_EDITS: list[tuple[str, str, str, Any]] = [  # document, key, label, value
 ]
 
 
+FRESH = "20200101T000000-f00d"
+"""The run id forged files carry, so they are not refused as a run the store holds."""
+
+
 def _jsonl_lines(env: Env) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in env.jsonl.read_text().splitlines()]
+    records = [json.loads(line) for line in env.jsonl.read_text().splitlines()]
+    for record in records:
+        record["doc"]["run_id"] = FRESH
+    return records
 
 
 def _first_of(records: list[dict[str, Any]], name: str) -> int:
@@ -262,14 +269,16 @@ def _jsonl_with(name: str, key: str, value: Any) -> Callable[[Env], Run]:
         doc[key] = value
         out = env.tmp / "run.jsonl"
         out.write_text("\n".join(json.dumps(r) for r in records) + "\n")
-        return Run(["import", str(out), "--db", str(env.db)], 2, (f"{out}:",))
+        return Run(["import", str(out), "--db", str(env.db)], 2, (f"{out}:{k + 1}:",))
     return make
 
 
-def _jsonl_text(transform: Callable[[str], str | bytes]) -> Callable[[Env], Run]:
+def _jsonl_text(transform: Callable[[str], str | bytes], label: str) -> Callable[[Env], Run]:
     def make(env: Env) -> Run:
         out = env.tmp / "run.jsonl"
-        content = transform(env.jsonl.read_text())
+        text = env.jsonl.read_text()
+        content = transform(text if label == "already-stored" else
+                            text.replace(env.run_id, FRESH))
         if isinstance(content, bytes):
             out.write_bytes(content)
         else:
@@ -291,7 +300,7 @@ def jsonl_cases() -> Iterator[Case]:
     texts: dict[str, Callable[[str], str | bytes]] = {
         "truncated": lambda t: t[: len(t) // 2],
         "no-start": lambda t: "\n".join(t.splitlines()[1:]),
-        "two-runs": lambda t: t + t.replace('"run_id":"', '"run_id":"x'),
+        "two-runs": lambda t: t + t.replace(FRESH, "20200101T000000-f00e"),
         "nested": lambda t: "[" * 100_000 + "]" * 100_000 + "\n",
         "not-object": lambda t: "[1, 2]\n" + t,
         "extra-key": lambda t: t.replace('{"name":', '{"x":1,"name":', 1),
@@ -303,7 +312,7 @@ def jsonl_cases() -> Iterator[Case]:
                                        "null", 1),
     }
     for label, transform in texts.items():
-        yield Case(f"jsonl-file-{label}", _jsonl_text(transform))
+        yield Case(f"jsonl-file-{label}", _jsonl_text(transform, label))
     yield Case("jsonl-file-sparse-600MB", _jsonl_sparse)
 
 
@@ -445,6 +454,12 @@ OPTIONS: list[tuple[str, list[str]]] = [
     ("simulate-bad-endpoint", ["simulate", "--design", "{design}", "--serial", "tcp:1"]),
     ("simulate-faults", ["simulate", "--design", "{design}", "--serial", "pty", "--faults",
                          "corrupt=7"]),
+    ("demo-onto-a-file", ["demo", "-o", "{csv}"]),
+    ("demo-onto-the-store", ["demo", "-o", "{db}"]),
+    ("demo-scenario", ["demo", "--scenario", "rusty", "-o", "{tmp}/d"]),
+    ("runs-no-db", ["runs"]),
+    ("unknown-command", ["frobnicate"]),
+    ("unknown-option", ["runs", "--db", "{db}", "--colour"]),
 ]
 
 

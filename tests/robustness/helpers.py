@@ -28,7 +28,7 @@ def cli(*args: str) -> tuple[int, str, str]:
 
 def toothscan(*args: str, timeout: float = 60, **kw) -> subprocess.CompletedProcess:
     """Run the toothscan command line in a subprocess."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT), **kw.pop("env", {})}
+    env = {**os.environ, **kw.pop("env", {})}
     return subprocess.run([sys.executable, "-m", "toothscan.cli", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout, **kw)
 
