@@ -37,11 +37,14 @@ class Env:
 
 @dataclass(frozen=True)
 class Run:
-    """How to run a case: arguments, the exit code, what the message must name."""
+    """How to run a case: arguments, the exit code, what the message must name; ``isolated``
+    runs it in a subprocess with a deadline (a command that would serve for ever if it
+    wrongly accepted its input, such as ``simulate``)."""
 
     args: list[str]
     code: int = 2
     needles: tuple[str, ...] = ()
+    isolated: bool = False
 
 
 @dataclass(frozen=True)
@@ -467,7 +470,7 @@ def _option_case(args: list[str]) -> Callable[[Env], Run]:
     def make(env: Env) -> Run:
         values = {"csv": env.csv, "db": env.db, "tmp": env.tmp, "design": env.design,
                   "plan": env.plan, "run": env.run_id}
-        return Run([a.format(**values) for a in args], 2, ())
+        return Run([a.format(**values) for a in args], 2, (), isolated=args[0] == "simulate")
     return make
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from tests.robustness.corpus import Env, all_cases
-from tests.robustness.helpers import assert_refused, assert_still_lists, cli
+from tests.robustness.helpers import assert_refused, assert_still_lists, cli, toothscan
 
 CASES = all_cases()
 
@@ -24,5 +24,10 @@ def test_bad_input(case, good, plan_path, design_path, exports, tmp_path):
     env = Env(tmp_path, good.path, design_path, plan_path, exports["csv"], exports["jsonl"],
               run_id)
     run = case.make(env)
-    assert_refused(cli(*run.args), run.code, *run.needles)
+    if run.isolated:
+        done = toothscan(*run.args, timeout=60)
+        result = (done.returncode, done.stdout, done.stderr)
+    else:
+        result = cli(*run.args)
+    assert_refused(result, run.code, *run.needles)
     assert_still_lists(good.path, good.runs)

@@ -595,11 +595,21 @@ def test_item14_a_second_serial_tcp_client_is_refused_and_the_first_scans_on(ser
     assert sum(len(b) for b in finished["batches"]) == 60
 
 
+def _simulate_once(*args: str) -> tuple[int, str, str]:
+    """``toothscan simulate`` that must refuse its arguments (a subprocess with a deadline:
+    if it wrongly serves, it is stopped and the test fails)."""
+    try:
+        done = toothscan("simulate", *args, timeout=30)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"simulate {' '.join(args)} served instead of refusing")
+    return done.returncode, done.stdout, done.stderr
+
+
 def test_item14_simulate_binds_loopback_unless_allowed(design_path):
-    assert_refused(cli("simulate", "--design", str(design_path), "--modbus-tcp", "0.0.0.0:0"),
+    assert_refused(_simulate_once("--design", str(design_path), "--modbus-tcp", "0.0.0.0:0"),
                    2, "0.0.0.0", "--allow-remote")
-    assert_refused(cli("simulate", "--design", str(design_path), "--serial",
-                       "socket://0.0.0.0:0"), 2, "0.0.0.0")
+    assert_refused(_simulate_once("--design", str(design_path), "--serial",
+                                  "socket://0.0.0.0:0"), 2, "0.0.0.0")
     from toothscan.simulator.server_links import bind_host
 
     host, warning = bind_host("0.0.0.0", "modbus-tcp endpoint", allow_remote=True)
@@ -971,14 +981,14 @@ def test_item18_clear_messages(good, exports, design_path, tmp_path):
                                           + r.split(",", 1)[1] for r in rows[1:]]) + "\n")
     assert_refused(cli("reconstruct", str(ids), "--probe-radius", "1", "-o",
                        str(tmp_path / "o")), 2, "outside 0..4294967295")
-    assert_refused(cli("simulate", "--design", str(design_path), "--modbus-tcp", "[::]:0"), 2,
+    assert_refused(_simulate_once("--design", str(design_path), "--modbus-tcp", "[::]:0"), 2,
                    "not a loopback address")
     import socket
 
     with closing(socket.create_server(("127.0.0.1", 0))) as taken:
         port = taken.getsockname()[1]
-        assert_refused(cli("simulate", "--design", str(design_path), "--modbus-tcp",
-                           f"127.0.0.1:{port}"), 2, "Address already in use")
+        assert_refused(_simulate_once("--design", str(design_path), "--modbus-tcp",
+                                      f"127.0.0.1:{port}"), 2, "Address already in use")
 
 
 # ---- 21: the documents say what an integrator needs --------------------------------------------
