@@ -223,11 +223,11 @@ class RunChecks:
     @classmethod
     def from_start(cls, doc: dict[str, Any]) -> RunChecks:
         """The checks of a run from its ``start`` (its plan validated in full)."""
-        from toothscan.geometry.plan import ScanPlan
+        from toothscan.geometry.plan import plan_of
 
         checks = cls(doc["run_id"])
         if doc["plan"] is not None:
-            plan = ScanPlan.from_dict(doc["plan"], where="start document: plan")
+            plan = plan_of(doc["plan"], where="start document: plan")
             if abs(plan.probe_radius - float(doc["probe_radius"])) > 1e-9:
                 raise ValueError(f"start document: probe_radius {doc['probe_radius']} is not "
                                  f"the plan's {plan.probe_radius}")

@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from toothscan.acquisition.store import RunStore  # noqa: E402
+from toothscan.acquisition.store import RunStore, StoredLine  # noqa: E402
 from toothscan.drivers.instrument import Identity, Instrument, SampleBatch, Status  # noqa: E402
 from toothscan.geometry.design import load_design  # noqa: E402
 from toothscan.geometry.files import write_text  # noqa: E402
@@ -56,7 +56,7 @@ class Clock:
 
 def bare_scan(plan) -> Clock:
     """The simulator alone over the plan."""
-    sim = connect_instrument(URL).sim
+    sim = connect_instrument(URL)  # the in-process simulator is an Instrument itself
     n = 0
     with Clock() as clock:
         sim.home()
@@ -133,6 +133,8 @@ def store_rate(db: Path, lines: int = 200, per_line: int = 1000, batch: int = 25
         t0 = time.perf_counter()
         store("start", {"run_id": "bench", "time": 0.0, "plan": None, "design_hash": "",
                         "instrument": {}, "operator": "", "part": {}, "probe_radius": 1.0})
+        store.declare_lines("bench", [StoredLine(line, 0, "convex", per_line)
+                                      for line in range(lines)])  # a run without plan
         seq = 0
         for line in range(lines):
             key = {"run_id": "bench", "line_id": line, "attempt": 1}

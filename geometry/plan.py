@@ -99,8 +99,8 @@ class ScanPlan:
                 return line
         raise KeyError(line_id)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
+    def to_dict(self) -> PlanDict:
+        out = PlanDict({
             "version": self.version,
             "kind": self.kind,
             "member": self.member,
@@ -128,7 +128,9 @@ class ScanPlan:
                 }
                 for line in self.lines
             ],
-        }
+        })
+        out.source = self
+        return out
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=1)
@@ -157,6 +159,23 @@ def parse_json(raw: bytes, where: str) -> Any:
         raise BadInput(f"{where}: not JSON: {exc.msg} at line {exc.lineno}") from None
     except RecursionError:
         raise BadInput(f"{where}: JSON nested too deeply") from None
+
+
+class PlanDict(dict):
+    """What :meth:`ScanPlan.to_dict` returns: the plan as a dict (docs/plan-format.md) that
+    also holds the :class:`ScanPlan` it was made from (``source``), so a consumer in this
+    process (the run store) need not parse and check it again. JSON writes it as a plain
+    object; like every document, it must not be modified."""
+
+    source: ScanPlan
+
+
+def plan_of(data: Any, where: str = "plan") -> ScanPlan:
+    """The ScanPlan of a plan dict: its ``source`` if :meth:`ScanPlan.to_dict` made it, else
+    parsed and checked (BadInput naming ``where``)."""
+    if isinstance(data, PlanDict):
+        return data.source
+    return _parse_plan(data, where)
 
 
 def _vec(v: np.ndarray) -> list[float]:
@@ -248,8 +267,10 @@ def _parse_plan(data: Any, where: str) -> ScanPlan:
                        "may have")
     lines = []
     seen_ids: set[int] = set()
+    fast = _fast_plan_columns(raw_lines)
     for k, raw in enumerate(raw_lines):
-        line = _parse_line(raw, f"{where}.lines[{k}]", flank, radius, n_teeth)
+        line = _parse_line(raw, f"{where}.lines[{k}]", flank, radius, n_teeth,
+                           None if fast is None else fast[k])
         if line.id in seen_ids:
             raise BadInput(f"{where}.lines[{k}].id = {line.id}: duplicated line id")
         seen_ids.add(line.id)
@@ -283,7 +304,8 @@ def _parse_pair(gp: Any, gwhere: str) -> GearPair:
     )
 
 
-def _parse_line(raw: Any, lwhere: str, flank: str, radius: float, n_teeth: int) -> ScanLine:
+def _parse_line(raw: Any, lwhere: str, flank: str, radius: float, n_teeth: int,
+                cols: dict[str, np.ndarray] | None = None) -> ScanLine:
     line_id = _integer(raw, "id", lwhere, 0, MAX_LINE_ID)
     psi = raw.get("psi")
     if psi is not None:
@@ -291,7 +313,6 @@ def _parse_line(raw: Any, lwhere: str, flank: str, radius: float, n_teeth: int) 
     targets = _get(raw, "targets", lwhere)
     if not isinstance(targets, list) or not targets or len(targets) > MAX_LINE_TARGETS:
         raise BadInput(f"{lwhere}.targets: expected a list of 1..{MAX_LINE_TARGETS} targets")
-    cols = _fast_columns(targets)
     if cols is None:  # something is wrong: find the first target and key to name
         cols = _checked_columns(targets, lwhere)
     points, centres = cols["point"], cols["probe_centre"]
@@ -320,10 +341,25 @@ _NUMBER_TYPES = {int, float}
 _VECTOR_KEYS = ("point", "normal", "probe_centre")
 
 
+def _fast_plan_columns(raw_lines: list[Any]) -> list[dict[str, np.ndarray]] | None:
+    """The target columns of every line of a well-formed plan in one vectorized pass (a
+    stored or generated plan parses in about a millisecond); None if anything is off (each
+    line is then checked target by target, and the first problem named)."""
+    try:
+        targets = [t for raw in raw_lines for t in raw["targets"]]
+        sizes = np.cumsum([len(raw["targets"]) for raw in raw_lines])[:-1]
+    except (TypeError, KeyError):
+        return None
+    cols = _fast_columns(targets)
+    if cols is None:
+        return None
+    parts = {key: np.split(value, sizes) for key, value in cols.items()}
+    return [{key: parts[key][k] for key in parts} for k in range(len(raw_lines))]
+
+
 def _fast_columns(targets: list[Any]) -> dict[str, np.ndarray] | None:
-    """The target columns of a well-formed line in one vectorized pass (a stored or generated
-    plan parses in milliseconds); None if anything is off (:func:`_checked_columns` then
-    names it)."""
+    """The target columns of well-formed targets in one vectorized pass; None if anything is
+    off."""
     try:
         vectors = [t[key] for t in targets for key in _VECTOR_KEYS]
         scalars = [t[key] for t in targets for key in ("face", "profile")]

@@ -98,7 +98,7 @@ class ModbusInstrumentState:
     def status_regs(self) -> list[int]:
         """Input registers 100..167."""
         s = self.inst.status()
-        busy = self._worker is not None and self._worker.is_alive()
+        busy = self.busy()
         regs = [0] * mm.STATUS_REGS
         state = mm.STATES.index(s.state) if s.state in mm.STATES else 0
         regs[mm.S_STATE] = state
@@ -145,8 +145,9 @@ class ModbusInstrumentState:
     # --- commands -------------------------------------------------------------------------
 
     def busy(self) -> bool:
-        """Whether a motion command runs."""
-        return self._worker is not None and self._worker.is_alive()
+        """Whether a motion command runs (its result, 131, still reads 1: a host that saw
+        it end may send the next command at once)."""
+        return self.result == mm.RESULT_RUNNING
 
     def refuses(self, client: object) -> bool:
         """Whether a motion of another connection runs (one controlling client)."""
@@ -165,13 +166,13 @@ class ModbusInstrumentState:
         args = (list(values[2:]) + [0] * 12)[:12]
         if token == 0:
             return ExcCodes.ILLEGAL_VALUE
+        if token == self.token and code != mm.CMD_ABORT:
+            return None  # a re-sent command (maybe on a new connection): not run again
         if self.refuses(client):
             return ExcCodes.DEVICE_BUSY
         if code == mm.CMD_ABORT:
             self.inst.abort()
             return None
-        if token == self.token:
-            return None  # a re-sent command: already accepted, do not run it again
         if self.busy():
             return ExcCodes.DEVICE_BUSY
         try:
@@ -228,7 +229,6 @@ class ModbusInstrumentState:
                     ln.first_seq = int(seq) % (1 << 32)
                 ln.last_seq = int(seq) % (1 << 32)
                 ln.produced += 1
-        self.line.state = "done"
 
     def _probe(self, centre: np.ndarray, normal: np.ndarray) -> None:
         seq, xyz = self.inst.probe_sample(centre, normal)
@@ -237,7 +237,9 @@ class ModbusInstrumentState:
     def _run(self, job: Any) -> None:
         try:
             job()
-            self.result = mm.RESULT_DONE
+            self.result = mm.RESULT_DONE  # first: a host that sees the line done may go on
+            if self.line.state == "scanning":
+                self.line.state = "done"
         except SimAlarm as exc:
             self._fail("alarm", exc.code)
         except SimAborted:

@@ -269,16 +269,30 @@ def pack_plan(plan: dict[str, Any]) -> str:
     """The plan as stored in ``runs.plan``: plan JSON whose target arrays are packed as
     base64 little-endian float64 (bit-exact; JSON float text of a 17 x 31 plan costs ~5 ms,
     which is most of what the store adds to a delay-free scan)."""
+    source = getattr(plan, "source", None)  # a PlanDict: pack from the plan's arrays
     lines = []
-    for line in plan["lines"]:
-        packed = {k: v for k, v in line.items() if k != "targets"}
+    for k, line in enumerate(plan["lines"]):
+        packed = {key: v for key, v in line.items() if key != "targets"}
         targets = line["targets"]
-        packed["packed_targets"] = {
-            key: _pack([float(x) for t in targets for x in
-                        (t[key] if key in _VECTORS else (t[key],))]) for key in _PACKED}
+        if source is not None:
+            packed["packed_targets"] = _pack_arrays(source.lines[k])
+        else:
+            packed["packed_targets"] = {
+                key: _pack([float(x) for t in targets for x in
+                            (t[key] if key in _VECTORS else (t[key],))]) for key in _PACKED}
         packed["n_targets"] = len(targets)
         lines.append(packed)
     return json.dumps({**plan, "lines": lines}, separators=(",", ":"))
+
+
+def _pack_arrays(line: Any) -> dict[str, str]:
+    """The packed targets of a ScanLine, from its arrays (the same bytes as :func:`_pack`)."""
+    import numpy as np
+
+    arrays = {"point": line.points, "normal": line.normals, "probe_centre": line.probe_centres,
+              "face": line.face, "profile": line.profile}
+    return {key: base64.b64encode(np.ascontiguousarray(arrays[key], dtype="<f8").tobytes()
+                                  ).decode("ascii") for key in _PACKED}
 
 
 def unpack_plan(text: str) -> dict[str, Any]:

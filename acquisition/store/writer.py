@@ -12,13 +12,12 @@ the committed attempt of each line.
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import repeat
 from typing import TYPE_CHECKING, Any
 
@@ -115,7 +114,8 @@ class StoreWriter(DocumentRouter):
         with self.db.lock:
             if not self._pending:
                 return
-            state = copy.deepcopy((self._keys, self._ord, self._session, self._open))
+            state = (dict(self._keys), dict(self._ord), dict(self._session),
+                     {run: replace(cur) for run, cur in self._open.items()})
             try:
                 with self.db.transaction() as conn, self.db.errors():
                     self._conn = conn
@@ -299,6 +299,10 @@ def plan_lines(plan: dict[str, Any]) -> list[StoredLine]:
     """The lines of a plan dict, with the nominal normals of their targets."""
     import numpy as np
 
+    source = getattr(plan, "source", None)  # a PlanDict: its plan's arrays
+    if source is not None:
+        return [StoredLine(line.id, line.tooth, line.flank or source.flank, len(line),
+                           line.normals) for line in source.lines]
     return [
         StoredLine(line["id"], line.get("tooth", 0), line.get("flank") or plan["flank"],
                    len(line["targets"]), np.array([t["normal"] for t in line["targets"]]))

@@ -109,17 +109,19 @@ def test_bad_input_is_one_line_and_exit_code_2(args, message):
     assert len(out.stderr.strip().splitlines()) == 1
 
 
-def test_unreachable_instrument_fails_with_exit_1_and_no_traceback():
+def test_unreachable_instrument_is_bad_input_in_one_line():
+    """As for ``scan``: an instrument that cannot be reached is exit 2, one line."""
     with socket.create_server(("127.0.0.1", 0)) as s:
         port = s.getsockname()[1]
     out = toothscan("instrument", f"modbus+tcp://127.0.0.1:{port}?timeout=0.2&retries=1",
                     "status")
-    assert out.returncode == 1 and "could not connect" in out.stderr
+    assert out.returncode == 2 and "cannot reach instrument" in out.stderr
+    assert "could not connect" in out.stderr and len(out.stderr.strip().splitlines()) == 1
     assert "Traceback" not in out.stderr
     if os.path.exists("/dev/nonexistent-tty"):
         pytest.skip("unexpected device")
     out = toothscan("instrument", "serial:///dev/nonexistent-tty?retries=1", "identify")
-    assert out.returncode == 1 and "could not reconnect" in out.stderr
+    assert out.returncode == 2 and "could not reconnect" in out.stderr
 
 
 @pytest.mark.parametrize("option, fmt", [("--modbus-tcp", "127.0.0.1:{}"),
