@@ -892,9 +892,15 @@ def test_item16_a_store_on_a_read_only_file_system(good, plan_path, tmp_path):
         subprocess.run(["umount", str(ro)], check=True)
 
 
-@pytest.mark.parametrize("target", ["missing-dir", "directory", "dev-full"])
-@pytest.mark.parametrize("command", ["design-derive", "plan", "plan-plot", "export", "reprocess",
-                                     "reconstruct", "scan-jsonl"])
+OUTPUT_CASES = [(command, target)
+                for command in ("design-derive", "plan", "plan-plot", "export", "reprocess",
+                                "reconstruct", "scan-jsonl")
+                for target in ("missing-dir", "directory", "dev-full")
+                # reprocess and reconstruct write a directory, which they create if missing
+                if not (command in ("reprocess", "reconstruct") and target == "missing-dir")]
+
+
+@pytest.mark.parametrize(("command", "target"), OUTPUT_CASES)
 def test_item16_output_paths_are_one_line(good, plan_path, design_path, exports, tmp_path,
                                           command, target):
     path = {"missing-dir": str(tmp_path / "none" / "out"), "directory": str(tmp_path),
@@ -914,10 +920,6 @@ def test_item16_output_paths_are_one_line(good, plan_path, design_path, exports,
         "scan-jsonl": ["scan", "--plan", str(plan_path), "--instrument", "sim://?accel=0",
                        "--db", str(good.path), "--jsonl", path],
     }[command]
-    if command == "reprocess" and target == "missing-dir":
-        pytest.skip("reprocess creates a missing output directory")
-    if command == "reconstruct" and target == "missing-dir":
-        pytest.skip("reconstruct creates a missing output directory")
     assert_refused(cli(*args), 2, path)
     assert_still_lists(good.path, good.runs)
 
