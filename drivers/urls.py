@@ -1,12 +1,13 @@
 """Instrument URLs and the scheme registry behind :func:`open_instrument`.
 
-Built-in schemes (docs/serial-protocol.md, docs/modbus-map.md):
+Built-in schemes (docs/serial-protocol.md, docs/modbus-map.md, docs/ipp-dme.md):
 
 - ``serial:///dev/ttyUSB0?baud=115200`` — serial protocol on a tty or pseudo-terminal;
 - ``socket://127.0.0.1:7000``, ``rfc2217://host:port`` — serial protocol over TCP (pyserial URL);
 - ``modbus+tcp://127.0.0.1:5020?unit=1`` — Modbus TCP;
 - ``modbus+rtu:///dev/ttyUSB1?baud=115200&parity=N`` — Modbus RTU on a tty;
-- ``modbus+rtu://socket://127.0.0.1:5021?unit=1`` — Modbus RTU frames carried over TCP.
+- ``modbus+rtu://socket://127.0.0.1:5021?unit=1`` — Modbus RTU frames carried over TCP;
+- ``ipp://127.0.0.1:1294?tool=Probe1&mode=point`` — a CMM's I++ DME server (docs/ipp-dme.md).
 
 Common query options: ``timeout`` (s, per call), ``retries``. Other schemes (``sim://``) are
 added by whoever assembles the tool with :func:`register_scheme`. The built-in drivers are
@@ -31,6 +32,7 @@ _BUILT_IN = {  # scheme -> (module, factory function), imported on first use
     "rfc2217": ("toothscan.drivers.serial_driver", "factory_serial"),
     "modbus+tcp": ("toothscan.drivers.modbus_driver", "factory_modbus"),
     "modbus+rtu": ("toothscan.drivers.modbus_driver", "factory_modbus"),
+    "ipp": ("toothscan.drivers.ipp_driver", "factory_ipp"),
 }
 
 

@@ -4,7 +4,8 @@ in this process (``sim://``), and the machine behind the protocol servers.
 :class:`SimInstrument` implements the instrument interface (batches of validated samples,
 alarms as :class:`~toothscan.drivers.instrument.InstrumentAlarm`) on top of its machine-level
 calls :meth:`SimInstrument.scan_samples` and :meth:`SimInstrument.probe_sample`, which the
-serial, Modbus and other servers use sample by sample. It holds one member (default the
+serial, Modbus and I++ DME servers use sample by sample (and :meth:`SimInstrument.move_axes`,
+a move without probing, for the I++ ``GoTo``). It holds one member (default the
 gear) with both flanks of all teeth, each the nominal flank displaced by the scenario's
 deviation (:mod:`simulator.scenarios`), and a ball probe (:mod:`simulator.probe`).
 Coordinates are mm in the member frame (z along the axis); tooth k is tooth 0 rotated by
@@ -354,6 +355,21 @@ class SimInstrument(Instrument):
             self._wait(np.linalg.norm(self._position - self._home) / self.timing.axis_speed)
             self._position = np.array(self._home)
             self._homed = True
+        finally:
+            self._end()
+
+    def move_axes(self, position: np.ndarray) -> None:
+        """Move the ball centre to ``position`` (3,) mm without probing (a CMM's GoTo):
+        distance / axis_speed. Raises SimAlarm 100 (not homed), 101 (outside the travel)
+        before moving, SimAborted."""
+        target = np.asarray(position, dtype=float).reshape(3)
+        if not np.isfinite(target).all():
+            raise BadInput(f"move target {tuple(target)}: expected three finite numbers")
+        self._begin("moving")
+        try:
+            self._check_ready(target[None])
+            self._wait(np.linalg.norm(target - self._position) / self.timing.axis_speed)
+            self._position = target
         finally:
             self._end()
 

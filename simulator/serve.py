@@ -4,7 +4,8 @@
 releases every pty, port and thread on :meth:`SimServers.stop` (also as a context manager).
 Endpoint strings are what ``toothscan simulate`` prints: ``serial: /dev/pts/N``,
 ``serial: socket://127.0.0.1:7000``, ``modbus-tcp: 127.0.0.1:5020``,
-``modbus-rtu: /dev/pts/M`` or ``modbus-rtu: socket://127.0.0.1:5021``.
+``modbus-rtu: /dev/pts/M``, ``modbus-rtu: socket://127.0.0.1:5021`` or
+``ipp: 127.0.0.1:1294`` (I++ DME, :mod:`simulator.ipp_server`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 from toothscan.geometry.errors import BadInput
 from toothscan.simulator.faults import FaultConfig
 from toothscan.simulator.instrument import SimInstrument
+from toothscan.simulator.ipp_server import IppServer
 from toothscan.simulator.modbus_server import ModbusInstrumentState, ModbusSimServer
 from toothscan.simulator.serial_server import SerialProtocolServer
 from toothscan.simulator.server_links import PtyLink, PtyPair, TcpLink, TtyLink
@@ -40,6 +42,7 @@ class SimServers:
         self.serial: list[SerialProtocolServer] = []
         self._modbus: ModbusSimServer | None = None
         self._pairs: list[PtyPair] = []
+        self.ipp: list[IppServer] = []
 
     def add_serial(self, where: str = "pty") -> str:
         """Serial protocol on ``pty`` (a new pseudo-terminal), ``socket://HOST:PORT`` or a tty
@@ -90,11 +93,23 @@ class SimServers:
         self.endpoints.append(f"modbus-rtu: {endpoint}")
         return endpoint
 
+    def add_ipp(self, where: str = "127.0.0.1:0", **options: object) -> str:
+        """I++ DME on HOST:PORT (loopback only; options of :class:`IppServer`: pose, report,
+        version, convention); returns ``HOST:PORT`` as bound."""
+        srv = IppServer(self.inst, *host_port(where, "ipp endpoint"), faults=self.faults,
+                        **options).start()  # type: ignore[arg-type]
+        self.ipp.append(srv)
+        self.endpoints.append(f"ipp: {srv.endpoint}")
+        return srv.endpoint
+
     def stop(self) -> None:
         """Stop motion and every server; release ptys, ports and threads."""
         for srv in self.serial:
             srv.stop()
         self.serial.clear()
+        for ipp in self.ipp:
+            ipp.stop()
+        self.ipp.clear()
         if self._modbus is not None:
             self._modbus.stop()
             self._modbus = None

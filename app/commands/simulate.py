@@ -30,6 +30,8 @@ from toothscan.geometry.errors import BadInput
               help="Serve Modbus TCP here (repeatable; port 0 picks a free port).")
 @click.option("--modbus-rtu", multiple=True, metavar="pty|socket://HOST:PORT|TTY",
               help="Serve Modbus RTU here (repeatable).")
+@click.option("--ipp", multiple=True, metavar="HOST:PORT",
+              help="Serve I++ DME here (repeatable; loopback; port 0 picks a free port).")
 @click.option("--unit", default=1, show_default=True, type=click.IntRange(1, 247),
               help="Modbus unit (device) id.")
 @click.option("--baud", default=115200, show_default=True, type=click.IntRange(50, 4_000_000),
@@ -41,15 +43,16 @@ from toothscan.geometry.errors import BadInput
               help="Timing: 1 real time, larger faster, 0 no delays.")
 def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um: float,
              probe_radius: float, serial: tuple[str, ...], modbus_tcp: tuple[str, ...],
-             modbus_rtu: tuple[str, ...], unit: int, baud: int, no_pacing: bool, faults: str,
-             accel: float) -> None:
+             modbus_rtu: tuple[str, ...], ipp: tuple[str, ...], unit: int, baud: int,
+             no_pacing: bool, faults: str, accel: float) -> None:
     """Serve a simulated instrument; print one endpoint per line; stop on SIGINT or SIGTERM."""
     from toothscan.simulator.faults import FaultConfig
     from toothscan.simulator.instrument import SimInstrument, Timing
     from toothscan.simulator.serve import SimServers
 
-    if not (serial or modbus_tcp or modbus_rtu):
-        raise BadInput("simulate: give at least one of --serial, --modbus-tcp, --modbus-rtu")
+    if not (serial or modbus_tcp or modbus_rtu or ipp):
+        raise BadInput("simulate: give at least one of --serial, --modbus-tcp, --modbus-rtu, "
+                       "--ipp")
     config = FaultConfig.parse(faults, seed=seed)
     inst = SimInstrument(load_design(design_path), scenario=scenario, seed=seed,
                          noise_um=noise_um, probe_radius=probe_radius, member=member,
@@ -64,6 +67,8 @@ def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um:
             servers.add_modbus_tcp(where)
         for where in modbus_rtu:
             servers.add_modbus_rtu(where)
+        for where in ipp:
+            servers.add_ipp(where)
         for line in servers.endpoints:
             click.echo(line)
         click.echo(f"serving {inst.identify().model} seed {seed} ({scenario}); "
