@@ -207,10 +207,10 @@ class Transaction:
 
 class IppSession:
     """One I++ session over ``link`` (see the module doc); ``url`` names the instrument in
-    errors, ``timeout`` (s) bounds every acknowledge."""
+    errors, ``timeout`` (s) bounds every acknowledge; command tags start at ``first_tag``."""
 
     def __init__(self, link: IppLink, url: str, timeout: float = 5.0,
-                 log: WireLog | None = None) -> None:
+                 log: WireLog | None = None, first_tag: int = 1) -> None:
         self.link = link
         self.url = url
         self.timeout = timeout
@@ -223,7 +223,7 @@ class IppSession:
         self._cond = threading.Condition()
         self._normal = threading.Lock()
         self._reading = threading.Lock()
-        self._tags = itertools.cycle(range(1, 100000))
+        self._tags = itertools.chain(range(first_tag, 100000), itertools.cycle(range(1, 100000)))
         self._etags = itertools.cycle(range(1, 10000))
         self._running = False
 
