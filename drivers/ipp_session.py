@@ -274,9 +274,9 @@ class IppSession:
 
     def call(self, text: str, *, event: bool = False, timeout: float | None = None
              ) -> Transaction:
-        """Send a command and wait until it is complete (``timeout`` s for the whole
-        transaction, default the session timeout)."""
-        tr = self.start(text, event=event, timeout=timeout)
+        """Send a command and wait until it is complete: the acknowledge within the session
+        timeout, the completion within ``timeout`` s (default the session timeout)."""
+        tr = self.start(text, event=event)
         self.wait(tr, timeout or self.timeout)
         return tr
 

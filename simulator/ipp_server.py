@@ -1,7 +1,8 @@
 """An I++ DME server (TCP) in front of a simulated instrument (docs/ipp-dme.md).
 
 One controlling client at a time: a second connection gets ``E0000 ! Error(3,0008,...)`` and
-is closed. Binds 127.0.0.1 unless ``allow_remote``. Per connection a reader thread parses
+is closed (after waiting :data:`HANDOVER_S` for the first one to go, as when a client
+reconnects). Binds 127.0.0.1 unless ``allow_remote``. Per connection a reader thread parses
 lines, answers the fast queue (commands with an event tag: AbortE, GetErrStatusE, GetPropE,
 OnMoveReportE) at once and queues the others; an executor thread runs them in order (so
 their data, errors and completions go out in order) on :class:`~simulator.ipp_dme.SimDme`.
@@ -41,6 +42,7 @@ from toothscan.simulator.ipp_dme import IppFault, SimDme
 from toothscan.simulator.ipp_motion import new_daemon, run_daemon
 
 STREAMING = ("ScanOnCurve",)
+HANDOVER_S = 0.25  # a new client waits this long for the previous one's connection to end
 POLL_S = 0.05
 ABORT_WAIT_S = 10.0
 SEND_TIMEOUT_S = 2.0
@@ -119,7 +121,7 @@ class IppServer:
                 sock, _ = self._listener.accept()
             except OSError:
                 return
-            if self.connection is not None and self.connection.alive:
+            if self.connection is not None and not self.connection.ended(HANDOVER_S):
                 self._refuse(sock)
                 continue
             if self.connection is not None:
@@ -161,6 +163,13 @@ class _Connection:
     def start(self) -> None:
         for t in self._threads:
             t.start()
+
+    def ended(self, wait: float) -> bool:
+        """Whether the connection ended (waiting up to ``wait`` s for it to)."""
+        deadline = time.monotonic() + wait
+        while self.alive and time.monotonic() < deadline:
+            time.sleep(0.01)
+        return not self.alive
 
     def join(self) -> None:
         for t in self._threads:
