@@ -199,6 +199,7 @@ class _Connection:
     def send_lines(self, replies: list[tuple[str, str, str]]) -> None:
         """Send response lines ``(tag, kind, body)`` in one write (faults drawn per line)."""
         data = bytearray()
+        count = 0
         for tag, kind, body in replies:
             line = encode(tag, f"{kind} {body}" if body else kind)
             f = self.server.faults
@@ -214,12 +215,13 @@ class _Connection:
                     at = f.choice("corrupt", len(line) - 2)
                     line = line[:at] + b"\x07" + line[at + 1:]
             data += line
+            count += 1
         with self._send_lock:
             if not self.alive or not data:
                 return
             try:
+                self.server.lines_out += count
                 self.sock.sendall(data)
-                self.server.lines_out += len(replies)
             except OSError:
                 threading.Thread(target=self.close, daemon=True).start()
 

@@ -184,6 +184,9 @@ def test_the_wire_log_holds_every_line_with_direction_and_time(make_sim, servers
     lines = log.read_text().splitlines()
     sent = [ln for ln in lines if " > " in ln]
     received = [ln for ln in lines if " < " in ln]
+    deadline = time.monotonic() + 2  # the server counts a line just after it sent it
+    while srv.ipp[0].lines_out < len(received) and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert len(sent) == srv.ipp[0].lines_in and len(received) == srv.ipp[0].lines_out
     assert all(ln[:4].isdigit() and ln[10] == "T" and ln[26] == "Z" for ln in lines)
     assert sum(" PtMeas(" in ln for ln in sent) == 5 and "EndSession()" in sent[-1]
