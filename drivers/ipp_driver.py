@@ -324,10 +324,9 @@ class IppInstrument(Instrument):
                 self.clear_errors()
                 raise BadInput(f"{self.url}: tool {wanted!r} not found (the server's tools: "
                                f"{', '.join(self._tools()) or 'none'})")
-        active = self._tool_name()
-        if wanted and active != wanted:
+        if wanted:  # also when it is active: the server knows whether a change needs motion
             self.command(call("ChangeTool", wanted), self.options.motion_timeout)
-            active = self._tool_name()
+        active = self._tool_name()
         if active in NOT_MEASURING or (wanted and active != wanted):
             raise BadInput(f"{self.url}: the active tool is {active!r}: give tool=NAME (the "
                            f"server's tools: {', '.join(self._tools()) or 'none'})")

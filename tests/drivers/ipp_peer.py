@@ -3,8 +3,13 @@ scripted lines, NIST's recorded sessions, and a small scripted CMM."""
 
 from __future__ import annotations
 
+import functools
 import os
 import re
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from collections import deque
 from collections.abc import Callable
@@ -19,9 +24,48 @@ REFERENCE = Path(os.environ.get("TOOTHSCAN_IPP_DME",
                                 Path(__file__).resolve().parents[3] / "shared" / "ipp-dme"))
 """The I++ DME reference material (spec text, NIST tools and sessions), outside the repo."""
 LOGS = REFERENCE / "nist" / "transcripts" / "ClientServerLogs"
+NIST_IPP = REFERENCE / "nist" / "nist-ipp"
+CACHE = Path(__file__).resolve().parents[2] / ".cache" / "nist-ipp"
+"""Where the NIST tools are built once (git-ignored; never committed)."""
 needs_reference = pytest.mark.skipif(not LOGS.is_dir(),
                                      reason=f"I++ DME reference material not at {REFERENCE}")
 CLOSE = object()  # in a reply list: the peer closes the connection after what came before
+
+
+@functools.cache
+def _built() -> Path:
+    CACHE.mkdir(parents=True, exist_ok=True)
+    bindir = CACHE / "nist-ipp-bin"
+    tools = ("checkerCmd", "parserRes")
+    if not all((bindir / t).exists() for t in tools):
+        with tempfile.TemporaryDirectory(dir=CACHE) as tmp:  # built aside, moved in whole
+            subprocess.run([sys.executable, str(NIST_IPP), "build", tmp], check=True,
+                           capture_output=True, timeout=600)
+            bindir.mkdir(exist_ok=True)
+            for t in tools:
+                os.replace(Path(tmp) / t, bindir / t)
+    return CACHE
+
+
+def nist(kind: str, lines: list[str], where: Path) -> tuple[int, str]:
+    """Run ``nist-ipp commands|responses`` over ``lines``: (exit code, its report)."""
+    if not NIST_IPP.exists():
+        pytest.skip(f"the NIST I++ DME tools are not at {NIST_IPP}")
+    if shutil.which("g++") is None:
+        pytest.skip("g++ is needed to build the NIST I++ DME tools")
+    cache = _built()
+    path = where / f"{kind}.txt"
+    path.write_text("\n".join(lines) + "\n")
+    run = subprocess.run([sys.executable, str(NIST_IPP), kind, str(path)], capture_output=True,
+                         text=True, timeout=600, env={**os.environ, "TMPDIR": str(cache)})
+    return run.returncode, run.stdout + run.stderr
+
+
+def wire(log: Path, direction: str) -> list[str]:
+    """The lines of a wire log sent (``>``) or received (``<``), as on the wire."""
+    marker = f" {direction} "
+    return [line.split(marker, 1)[1] for line in log.read_text().splitlines()
+            if line[27:30] == marker]
 
 
 class ScriptedLink:
