@@ -8,11 +8,11 @@ import select
 import socket
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.drivers.conftest import design, line_targets, make_sim  # noqa: F401 (fixtures)
 from tests.drivers.ipp_peer import LOGS, needs_reference, nist, recorded_commands
 from toothscan.drivers.ipp_codec import (
     number,
@@ -21,9 +21,37 @@ from toothscan.drivers.ipp_codec import (
     parse_report,
     parse_response,
 )
+from toothscan.geometry.design import load_design
 from toothscan.geometry.errors import BadInput
-from toothscan.simulator.instrument import Timing
+from toothscan.geometry.flank import nominal_flank
+from toothscan.simulator.instrument import SimInstrument, Timing
 from toothscan.simulator.ipp_server import IppServer
+
+DESIGN = Path(__file__).resolve().parents[2] / "examples" / "hypoid-6x37.toml"
+
+
+@pytest.fixture(scope="module")
+def design():
+    return load_design(DESIGN)
+
+
+@pytest.fixture
+def make_sim(design):
+    """make_sim(timing=...) -> a SimInstrument of the example design, seed 1."""
+    return lambda timing=None: SimInstrument(design, seed=1,
+                                             timing=timing or Timing(accel=None))
+
+
+@pytest.fixture(scope="module")
+def line_targets(design):
+    """Probe-centre targets and normals of a line on the convex flank of tooth 0."""
+    flank = nominal_flank(design, member="gear", side="convex")
+
+    def targets(k: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+        p, n = flank.evaluate(np.full(m, -0.7 + 0.35 * (k % 5)), np.linspace(-0.8, 0.8, m))
+        return p + n, n
+
+    return targets
 
 
 class Client:
