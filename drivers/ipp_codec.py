@@ -17,6 +17,8 @@ import math
 import re
 from dataclasses import dataclass
 
+import numpy as np
+
 from toothscan.geometry.errors import BadInput
 
 MAX_LINE = 65536
@@ -264,15 +266,15 @@ def parse_error(body: str) -> IppError:
     return IppError(int(severity), int(code), str(args[2]), str(args[3]))
 
 
-def parse_numbers(body: str) -> list[float]:
+def parse_numbers(body: str) -> np.ndarray:
     """A data body of numbers only (scan reports), fast; BadInput if it is anything else."""
     if not _NUMBERS_ONLY.fullmatch(body):
         raise BadInput(f"data {body[:80]!r}: expected numbers separated by commas")
     try:
-        values = [float(v) for v in body.split(",")]
+        values = np.array(body.split(","), dtype=float)
     except ValueError:
         raise BadInput(f"data {body[:80]!r}: not a list of numbers") from None
-    if not all(math.isfinite(v) for v in values):
+    if not np.isfinite(values).all():
         raise BadInput(f"data {body[:80]!r}: numbers must be finite")
     return values
 

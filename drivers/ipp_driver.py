@@ -8,7 +8,8 @@ report formats (``OnPtMeasReport`` / ``OnScanReport``) and the part alignment
 position in both systems); lines are measured by :mod:`toothscan.drivers.ipp_measure`.
 
 Errors: a response error of severity 2 or more puts the server in its error state; the driver
-sends ``ClearAllErrors()`` and raises (:func:`exception_for`): ``0006`` transaction aborted as
+sends ``ClearAllErrors()`` (and ``GetErrorInfo`` for an error number the server defines) and
+raises (:func:`exception_for`): ``0006`` transaction aborted as
 :class:`InstrumentAborted`, machine errors (limits, collision, emergency stop, severity 9) as
 :class:`InstrumentAlarm`, everything else (surface not found, bad argument, ...) as
 :class:`CommandRejected`. Warnings (severity 0, 1) are reported as fault events. A broken
@@ -39,6 +40,7 @@ from toothscan.drivers.instrument import (
 )
 from toothscan.drivers.ipp_align import CONVENTIONS, CsyTransform, csy_arguments
 from toothscan.drivers.ipp_codec import (
+    ERRORS,
     Call,
     IppError,
     Name,
@@ -247,9 +249,23 @@ class IppInstrument(Instrument):
                                     "method": err.method}))
         try:
             self.clear_errors()
+            err = self._explained(err)
         except InstrumentError:  # the session ended: the next StartSession clears anyway
             pass
         raise exception_for(self.url, tr.name, err)
+
+    def _explained(self, err: IppError) -> IppError:
+        """A server-defined error (not in the spec's table) with the server's own text from
+        ``GetErrorInfo``."""
+        if err.code in ERRORS:
+            return err
+        tr = self.session_call(call("GetErrorInfo", err.code))
+        if tr.errors or not tr.data:
+            self.clear_errors()
+            return err
+        items = parse_items_safe(self, "GetErrorInfo", tr.data[0])
+        info = str(items[0]) if items and isinstance(items[0], str) else tr.data[0]
+        return IppError(err.severity, err.code, err.method, f"{err.text} ({info})")
 
     def clear_errors(self) -> None:
         """Leave the server's error state (after an AbortE: once the AbortE is complete)."""

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from toothscan.drivers.instrument import InstrumentError, ProtocolError, SampleBatch
-from toothscan.drivers.ipp_codec import Call, number, parse_numbers, parse_report
+from toothscan.drivers.ipp_codec import Call, parse_numbers, parse_report
 from toothscan.drivers.ipp_driver import IppInstrument, coordinates
 from toothscan.drivers.ipp_session import Transaction
 from toothscan.geometry.errors import BadInput
@@ -195,16 +195,16 @@ def scan_curve(inst: IppInstrument, line_id: int, centres: np.ndarray, normals: 
 
 
 def curve(surface: np.ndarray, normals: np.ndarray) -> str:
-    data = ",".join(f"{number(p[0])},{number(p[1])},{number(p[2])},{number(n[0])},"
-                    f"{number(n[1])},{number(n[2])},1" for p, n in zip(surface, normals,
-                                                                       strict=True))
+    """ScanOnCurve of contact points (tag 1), fixed point to 1e-6 mm (|x| < 1e9)."""
+    point = "{:.6f},{:.6f},{:.6f},{:.6f},{:.6f},{:.6f},1".format
+    data = ",".join(point(*row) for row in np.hstack([surface, normals]).tolist())
     return f"ScanOnCurve(Closed(0), Format(X(), Y(), Z(), IJK(), tag), Data({data}))"
 
 
 def curve_centres(inst: IppInstrument, tr: Transaction, body: str, width: int) -> np.ndarray:
     """Ball centres (k, 3) of one scan data line (X, Y, Z, I, J, K[, ER] per point)."""
     try:
-        values = np.array(parse_numbers(body))
+        values = parse_numbers(body)
     except BadInput as exc:
         raise ProtocolError(inst.url, "ScanOnCurve", body[:120], str(exc)) from None
     if values.size % width:

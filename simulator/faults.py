@@ -8,7 +8,8 @@ depend on how often another kind is drawn. Who draws what:
   ``drop`` (no reply), ``delay`` (reply held back ``delay_s`` seconds), ``disconnect`` (the
   connection is closed);
 - instrument faults, drawn by :class:`simulator.instrument.SimInstrument` per sample:
-  ``alarm`` (an overtravel or probe-collision alarm) and ``stuck`` (stuck probe).
+  ``alarm`` (an overtravel or probe-collision alarm), ``stuck`` (stuck probe) and ``miss``
+  (no contact: the surface was not found, as where a part has a burr or a chip).
 
 Every fault that fires is counted in :attr:`FaultConfig.fired`. Each kind can be switched off
 and on again (:meth:`FaultConfig.enable`) without changing its rate; a switched-off kind draws
@@ -25,9 +26,9 @@ import numpy as np
 
 from toothscan.geometry.errors import BadInput
 
-KINDS: tuple[str, ...] = ("corrupt", "drop", "delay", "disconnect", "alarm", "stuck")
+KINDS: tuple[str, ...] = ("corrupt", "drop", "delay", "disconnect", "alarm", "stuck", "miss")
 TRANSPORT_KINDS: tuple[str, ...] = ("corrupt", "drop", "delay", "disconnect")
-INSTRUMENT_KINDS: tuple[str, ...] = ("alarm", "stuck")
+INSTRUMENT_KINDS: tuple[str, ...] = ("alarm", "stuck", "miss")
 DEFAULT_DELAY_S = 0.5
 
 

@@ -34,9 +34,9 @@ Axis travel: the box |x|, |y| <= R_max + TRAVEL_MARGIN, z_min − TRAVEL_MARGIN 
 z_max + TRAVEL_MARGIN around the member's flanks (R_max, z range from both flanks of tooth 0).
 Home is (0, 0, z_max + TRAVEL_MARGIN).
 
-Faults: ``alarm`` and ``stuck`` are drawn once per sample, in that order (each from its own
-seeded stream, :mod:`simulator.faults`); an injected alarm is 101 or 102 (chosen from the alarm
-stream). Transport faults are left to the servers.
+Faults: ``alarm``, ``miss`` and ``stuck`` are drawn once per sample, in that order (each from
+its own seeded stream, :mod:`simulator.faults`); an injected alarm is 101 or 102 (chosen from
+the alarm stream), an injected miss is 103. Transport faults are left to the servers.
 
 Timing (:class:`Timing`): the move to the first target of a line (and to a single point, and
 home) takes distance / axis_speed; each further sample takes max(step / scan_speed,
@@ -468,6 +468,8 @@ class SimInstrument(Instrument):
             code = (ALARM_OVERTRAVEL, ALARM_COLLISION)[self.faults.choice("alarm", 2)]
             name = "overtravel" if code == ALARM_OVERTRAVEL else "probe collision"
             self._raise(code, f"{name} at target {j} of {m} (injected)")
+        if self.faults.draw("miss"):
+            self._raise(ALARM_NO_CONTACT, f"no contact at target {j} of {m} (injected)")
 
     def _wait(self, machine_seconds: float) -> None:
         if self._abort.wait(self.timing.real(float(machine_seconds))):

@@ -14,7 +14,8 @@ def instrument(url: str, action: str) -> None:
     """Connect to the instrument at URL and identify it, show its status, or home it.
 
     URL: serial:///dev/ttyUSB0?baud=115200, socket://HOST:PORT, modbus+tcp://HOST:PORT?unit=1,
-    modbus+rtu:///dev/ttyUSB1?baud=115200, modbus+rtu://socket://HOST:PORT or sim://?...
+    modbus+rtu:///dev/ttyUSB1?baud=115200, modbus+rtu://socket://HOST:PORT,
+    ipp://HOST:PORT?tool=NAME (I++ DME) or sim://?...
     """
     from toothscan.instruments import open_instrument
 

@@ -109,3 +109,14 @@ def test_alignment_file_and_url_options(tmp_path):
                          ("ipp://h:1?origin=1,2&axis=0,0,1", "three")):
         with pytest.raises(BadInput, match=message):
             parse_options(url)
+
+
+def test_the_worked_example_of_the_docs():
+    """docs/ipp-dme.md, Part alignment: the gear axis along machine y."""
+    frame = PartFrame.from_axes([400, 250, -120], [0, 1, 0], [1, 0, 0])
+    assert np.allclose(csy_arguments(frame, "nist"), (-400, -120, -250, 90, 180, 180))
+    assert np.allclose(csy_arguments(frame, "origin"), (400, 250, -120, 90, 180, 180))
+    machine = frame.to_machine(np.array([150.0, 0.0, -30.0]))
+    assert np.allclose(machine, (550, 220, -120))
+    csy = CsyTransform.from_arguments((-400, -120, -250, 90, 180, 180), "nist")
+    assert np.allclose(csy.from_machine(machine), (150, 0, -30), atol=1e-9)

@@ -49,7 +49,10 @@ def test_data_bodies_of_every_kind_parse():
     assert ic.parse_report("X(1), Y(2.5), Z(-3), IJK(0, 0, 1)", ("X", "Y", "Z", "IJK")) == [
         1.0, 2.5, -3.0, 0.0, 0.0, 1.0]
     assert ic.parse_report("X(1), Z(2), Y(3)", ("X", "Y", "Z")) is None
-    assert ic.parse_numbers("1.5,2,-3e-2, 4") == [1.5, 2.0, -0.03, 4.0]
+    assert ic.parse_numbers("1.5,2,-3e-2, 4").tolist() == [1.5, 2.0, -0.03, 4.0]
+    for bad in ("1,,2", "1,2e", "1,nan", "X(1)"):
+        with pytest.raises(BadInput):
+            ic.parse_numbers(bad)
 
 
 @pytest.mark.parametrize("line, code", [

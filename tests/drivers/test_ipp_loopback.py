@@ -214,3 +214,34 @@ def test_a_faulty_link_loses_nothing_and_stores_each_target_once(mode, design, m
     for (_, _, s), line in zip(lines, plan.lines, strict=True):
         assert np.array_equal(s["idx"], np.arange(len(line)))
     assert sum(injected.fired.values()) > 0
+
+
+def test_surface_not_found_is_retried_then_fails_the_run_with_its_code(design, make_sim,
+                                                                      servers, tmp_path):
+    plan = contact_line_plan(design, "convex", lines=2, points=6)
+    sim = make_sim(faults="miss=1")
+    inst = open_instrument(f"ipp://{servers(sim).add_ipp()}?{QUICK}")
+    with RunStore(tmp_path / "runs.db") as store:
+        result = RunEngine(inst, [store], max_attempts=2, retry_delay=0.01).run(plan)
+        info = store.run(result.run_id)
+    inst.close()
+    assert result.exit_status == "fail" and "error 1006: Surface not found" in result.reason
+    server_errors = [f for f in info["faults"] if f["kind"] == "server-error"]
+    assert len(server_errors) == 2 and "error 1006 (severity 2)" in server_errors[0]["detail"]
+    assert "no contact at target 0 of 1 (injected)" in server_errors[0]["detail"]
+
+
+def test_other_teeth_are_the_plan_turned_about_the_gear_axis(design, make_sim, servers,
+                                                             tmp_path):
+    plan = contact_line_plan(design, "both", lines=2, points=6, teeth=(0, 5, 20))
+    pose = PartFrame.from_axes([10.0, 20.0, 250.0], [0.0, 0.0, -1.0])  # the gear upside down
+    endpoint = servers(make_sim(seed=6)).add_ipp(pose=pose)
+    origin, axis = ",".join(map(str, pose.origin)), ",".join(map(str, pose.rotation[:, 2]))
+    inst = open_instrument(f"ipp://{endpoint}?{QUICK}&origin={origin}&axis={axis}")
+    with RunStore(tmp_path / "runs.db") as store:
+        result = RunEngine(inst, [store]).run(plan)
+        lines = list(store.committed_lines(result.run_id))
+    inst.close()
+    assert result.exit_status == "success", result.reason
+    assert sorted({(li.tooth, li.flank) for li, _, _ in lines}) == [
+        (t, f) for t in (0, 5, 20) for f in ("concave", "convex")]

@@ -311,7 +311,9 @@ def test_scan_mode_needs_one_point_per_nominal():
         list(inst.scan_line(1, *targets(3)))
     assert "ScanOnCurveDensity(Dis(1), Angle(10), AtNominals(1))" in " ".join(link.sent)
     curve = next(line for line in link.sent if "ScanOnCurve(" in line)
-    assert curve.endswith("Data(0,0,0,0,0,1,1,3.5,0,0,0,0,1,1,7,0,0,0,0,1,1))")
+    assert curve.endswith("Data(0.000000,0.000000,0.000000,0.000000,0.000000,1.000000,1,"
+                          "3.500000,0.000000,0.000000,0.000000,0.000000,1.000000,1,"
+                          "7.000000,0.000000,0.000000,0.000000,0.000000,1.000000,1))")
 
 
 def test_command_tags_on_the_wire_are_never_00000():
@@ -322,3 +324,26 @@ def test_command_tags_on_the_wire_are_never_00000():
         session.call("IsHomed()")
     tags = [line[:5] for line in link.sent]
     assert "00000" not in tags and tags[9:11] == ["99999", command_tag(1)]
+
+
+def test_a_server_defined_error_is_explained_with_get_error_info():
+    cmm = ScriptedCmm()
+    cmm.override["PtMeas"] = ["TAG &", 'TAG ! Error(3, 8123, "Probe", "Vendor error")', "TAG %"]
+    cmm.override["GetErrorInfo"] = ["TAG &", 'TAG # "Probe head too warm"', "TAG %"]
+    inst, link = driver(cmm)
+    inst.connect()
+    with pytest.raises(CommandRejected, match=r"error 8123: Vendor error \(Probe head too warm"):
+        list(inst.scan_line(1, *targets(1)))
+    assert [line[6:] for line in link.sent[-2:]] == ["ClearAllErrors()", "GetErrorInfo(8123)"]
+
+
+def test_the_ipp_driver_loads_only_for_ipp_urls():
+    import subprocess
+    import sys
+
+    code = ("import sys; from toothscan.drivers.urls import open_instrument, schemes; "
+            "assert 'ipp' in schemes(); open_instrument('modbus+tcp://127.0.0.1:1'); "
+            "assert 'toothscan.drivers.ipp_driver' not in sys.modules; "
+            "open_instrument('ipp://127.0.0.1'); "
+            "assert 'toothscan.drivers.ipp_driver' in sys.modules")
+    assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0
