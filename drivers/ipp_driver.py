@@ -105,6 +105,7 @@ class IppInstrument(Instrument):
         self._abort_tr: Transaction | None = None
         self._needs_clear = False
         self._aligned = True
+        self._homed = False
         self._lock = threading.RLock()
 
     # --- the Instrument interface ---------------------------------------------------------
@@ -125,6 +126,9 @@ class IppInstrument(Instrument):
                 except (ConnectionLost, _Busy) as exc:
                     error = exc
                     self._drop_session()
+                except BaseException:  # a refused session or a bad choice: let go of it
+                    self.close()
+                    raise
             assert error is not None
             raise error
 
@@ -198,9 +202,9 @@ class IppInstrument(Instrument):
         tr = self.session_call("GetErrStatusE()", event=True)
         in_error = self.values(tr, "GetErrStatusE", ("ErrStatus",))["ErrStatus"][0] != 0
         busy = any(t.name not in ("GetErrStatusE",) for t in self.session.in_flight())
-        if in_error:
+        if in_error:  # only GetErrStatusE is answered now: the rest as last known
             err = self.last_error or IppError(3, 1000, "", "Machine in error state")
-            return Status("alarm", False, self.radius, err.code, err.text)
+            return Status("alarm", self._homed, self.radius, err.code, err.text)
         homed = self._is_homed()
         pos = self._position()
         return Status("moving" if busy else "idle", homed, self.radius,
@@ -307,6 +311,9 @@ class IppInstrument(Instrument):
         self.check(tr)
         self._needs_clear = False
         self.version = self._dme_version()
+        if self.options.mode == "scan" and version_tuple(self.version) < (1, 4, 3):
+            raise BadInput(f"{self.url}: mode=scan needs ScanOnCurve (I++ DME 1.4.3); the "
+                           f"server speaks {self.version}: use mode=point")
         self.machine_class = self._machine_class()
         self._choose_tool()
         self.radius = self._tool_radius()
@@ -340,7 +347,7 @@ class IppInstrument(Instrument):
                 self.clear_errors()
                 raise BadInput(f"{self.url}: tool {wanted!r} not found (the server's tools: "
                                f"{', '.join(self._tools()) or 'none'})")
-        if wanted:  # also when it is active: the server knows whether a change needs motion
+            # also when it is active: the server knows whether a change needs motion
             self.command(call("ChangeTool", wanted), self.options.motion_timeout)
         active = self._tool_name()
         if active in NOT_MEASURING or (wanted and active != wanted):
@@ -385,9 +392,6 @@ class IppInstrument(Instrument):
         names = self.report_names()
         self.command(call("OnPtMeasReport", *props(*names)))
         if self.options.mode == "scan":
-            if version_tuple(self.version) < (1, 4, 3):
-                raise BadInput(f"{self.url}: mode=scan needs ScanOnCurve (I++ DME 1.4.3); the "
-                               f"server speaks {self.version}: use mode=point")
             self.command(call("OnScanReport", *props(*names)))
             self.command("ScanOnCurveDensity(Dis(1), Angle(10), AtNominals(1))")
 
@@ -436,7 +440,8 @@ class IppInstrument(Instrument):
 
     def _is_homed(self) -> bool:
         tr = self.command("IsHomed()")
-        return self.values(tr, "IsHomed", ("IsHomed",))["IsHomed"][0] != 0
+        self._homed = self.values(tr, "IsHomed", ("IsHomed",))["IsHomed"][0] != 0
+        return self._homed
 
     def _position(self) -> np.ndarray:
         tr = self.command("Get(X(), Y(), Z())")

@@ -152,6 +152,7 @@ class _Connection:
         sock.settimeout(SEND_TIMEOUT_S)
         self.alive = True
         self.aborting = False
+        self._finished = threading.Event()
         self._jobs: deque[_Job] = deque()  # the first ``_acked`` are acknowledged
         self._acked = 0
         self._running = False
@@ -165,11 +166,8 @@ class _Connection:
             t.start()
 
     def ended(self, wait: float) -> bool:
-        """Whether the connection ended (waiting up to ``wait`` s for it to)."""
-        deadline = time.monotonic() + wait
-        while self.alive and time.monotonic() < deadline:
-            time.sleep(0.01)
-        return not self.alive
+        """Whether the connection ended and its motion stopped (waiting up to ``wait`` s)."""
+        return self._finished.wait(wait)
 
     def join(self) -> None:
         for t in self._threads:
@@ -177,7 +175,8 @@ class _Connection:
                 t.join(timeout=5)
 
     def close(self) -> None:
-        """The client left or the server stops: stop motion, end the session."""
+        """The client left or the server stops: stop motion, end the session; the connection
+        has ended (:meth:`ended`) once its motion stopped."""
         with self._cond:
             if not self.alive:
                 return
@@ -190,6 +189,7 @@ class _Connection:
             pass
         self.sock.close()
         self.dme.close_session()
+        self._finished.set()
 
     # --- output ---------------------------------------------------------------------------
 
