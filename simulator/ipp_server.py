@@ -25,6 +25,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+from toothscan.drivers.ipp_align import CONVENTIONS, PartFrame
 from toothscan.drivers.ipp_codec import (
     MAX_LINE,
     UNSOLICITED,
@@ -65,17 +66,23 @@ class _Job:
 
 
 class IppServer:
-    """I++ DME on ``host:port`` (port 0: a free port) for ``inst``; ``dme`` options are
-    those of :class:`~toothscan.simulator.ipp_dme.SimDme` (pose, report, version,
-    convention)."""
+    """I++ DME on ``host:port`` (port 0: a free port) for ``inst``; ``pose``, ``report``,
+    ``version`` and ``convention`` are those of :class:`~toothscan.simulator.ipp_dme.SimDme`
+    (where the part sits, what a report's X, Y, Z are, the DME version announced, the reading
+    of SetCsyTransformation's translation)."""
 
     def __init__(self, inst: SimInstrument, host: str = "127.0.0.1", port: int = 0,
                  faults: FaultConfig | None = None, *, allow_remote: bool = False,
-                 queue_size: int = 16, **dme: object) -> None:
+                 queue_size: int = 16, pose: PartFrame | None = None, report: str = "centre",
+                 version: str = "1.4.3", convention: str = "nist") -> None:
         if not allow_remote and not is_loopback(host):
             raise BadInput(f"ipp endpoint {host}:{port}: the simulator serves loopback only "
                            "(127.0.0.1) unless remote clients are allowed")
-        self.dme = SimDme(inst, **dme)  # type: ignore[arg-type]
+        if report not in ("centre", "surface") or convention not in CONVENTIONS:
+            raise BadInput(f"ipp server: report {report!r} / convention {convention!r}: "
+                           f"expected centre|surface and {'|'.join(CONVENTIONS)}")
+        self.dme = SimDme(inst, pose=pose, report=report, version=version,
+                          convention=convention)
         self.faults = faults
         self.queue_size = queue_size
         try:
