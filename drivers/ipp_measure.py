@@ -83,13 +83,15 @@ def unit(inst: IppInstrument, ijk: np.ndarray, tr: Transaction) -> np.ndarray:
 
 def check_deviation(inst: IppInstrument, command: str, xyz: np.ndarray, targets: np.ndarray,
                     normals: np.ndarray, tr: Transaction) -> None:
+    """ProtocolError if a ball centre (k, 3) lies further than max_dev from its target along
+    the normal."""
     limit = inst.options.max_dev or 0.5 * inst.radius
-    along = np.einsum("ij,ij->i", xyz - targets, normals)
-    bad = np.flatnonzero(np.abs(along) > limit)
-    if bad.size:
+    along = ((xyz - targets) * normals).sum(axis=1)
+    worst = int(np.argmax(np.abs(along)))
+    if abs(along[worst]) > limit:
         raise ProtocolError(
             inst.url, command, tr.last_reply,
-            f"ball centre {along[bad[0]]:+.4f} mm from its target along the normal (more than "
+            f"ball centre {along[worst]:+.4f} mm from its target along the normal (more than "
             f"max_dev={limit:g} mm): is report={inst.options.report} what the server reports, "
             "and is the part alignment right?")
 
@@ -128,7 +130,8 @@ def scan_points(inst: IppInstrument, line_id: int, centres: np.ndarray, normals:
                 points = []
             inst.session.wait(tr, inst.options.motion_timeout)
             window.popleft()
-            inst.check(tr, line_id, f" at target {k} of line {line_id}")
+            if tr.errors or inst.session.unsolicited:
+                inst.check(tr, line_id, f" at target {k} of line {line_id}")
             points.append((k, point_centre(inst, tr, centres[k], normals[k])))
         retract(inst, centres[-1], normals[-1])
     except GeneratorExit:

@@ -129,7 +129,7 @@ class TcpLink:
             if end >= 0:
                 lines = bytes(self._buf[: end + 1]).splitlines(keepends=True)
                 del self._buf[: end + 1]
-                if any(len(line) > MAX_LINE + 2 for line in lines):
+                if end > MAX_LINE and any(len(line) > MAX_LINE + 2 for line in lines):
                     raise OverlongLine(f"a line of more than {MAX_LINE} characters")
                 return lines
             if len(self._buf) > MAX_LINE + 2:
