@@ -80,17 +80,24 @@ def test_every_command_and_response_of_a_point_mode_scan_passes_nist(design, mak
 @needs_reference
 @pytest.mark.slow
 def test_a_scan_mode_session_passes_nist_where_nist_knows_the_commands(design, make_sim,
-                                                                       servers, tmp_path):
+                                                                       servers, tmp_path,
+                                                                       capsys):
     """ScanOnCurve and Tool.AvrRadius are I++ DME 1.4.3: checked against the spec's syntax
     here; everything else of the session goes through NIST's tools."""
     log, plan, lines = scan_session(design, make_sim, servers, tmp_path, "scan", "1.4.3")
     commands, responses = wire(log, ">"), wire(log, "<")
     new = [c for c in commands if NEW_IN_143.search(c)]
     new_tags = {c[:5] for c in new}
-    code, report = nist("commands", [c for c in commands if c[:5] not in new_tags], tmp_path)
+    known = [c for c in commands if c[:5] not in new_tags]
+    code, report = nist("commands", known, tmp_path)
     assert code == 0, report
-    code, report = nist("responses", [r for r in responses if r[:5] not in new_tags], tmp_path)
+    answers = [r for r in responses if r[:5] not in new_tags]
+    code, report = nist("responses", answers, tmp_path)
     assert code == 0, report
+    with capsys.disabled():
+        print(f"\nscan mode: NIST checker {len(known)} commands, parser {len(answers)} "
+              f"responses: no errors; {len(new)} I++ 1.4.3 commands and "
+              f"{len(responses) - len(answers)} responses to them checked against the spec")
     curves = [parse_command(c) for c in new if " ScanOnCurve(" in c]
     assert len(curves) == len(plan.lines)
     for cmd, line in zip(curves, plan.lines, strict=True):
