@@ -4,7 +4,8 @@ in this process (``sim://``), and the machine behind the protocol servers.
 :class:`SimInstrument` implements the instrument interface (batches of validated samples,
 alarms as :class:`~toothscan.drivers.instrument.InstrumentAlarm`) on top of its machine-level
 calls :meth:`SimInstrument.scan_samples` and :meth:`SimInstrument.probe_sample`, which the
-serial, Modbus and other servers use sample by sample. It holds one member (default the
+serial, Modbus and I++ DME servers use sample by sample (and :meth:`SimInstrument.move_axes`,
+a move without probing, for the I++ ``GoTo``). It holds one member (default the
 gear) with both flanks of all teeth, each the nominal flank displaced by the scenario's
 deviation (:mod:`simulator.scenarios`), and a ball probe (:mod:`simulator.probe`).
 Coordinates are mm in the member frame (z along the axis); tooth k is tooth 0 rotated by
@@ -33,9 +34,9 @@ Axis travel: the box |x|, |y| <= R_max + TRAVEL_MARGIN, z_min − TRAVEL_MARGIN 
 z_max + TRAVEL_MARGIN around the member's flanks (R_max, z range from both flanks of tooth 0).
 Home is (0, 0, z_max + TRAVEL_MARGIN).
 
-Faults: ``alarm`` and ``stuck`` are drawn once per sample, in that order (each from its own
-seeded stream, :mod:`simulator.faults`); an injected alarm is 101 or 102 (chosen from the alarm
-stream). Transport faults are left to the servers.
+Faults: ``alarm``, ``miss`` and ``stuck`` are drawn once per sample, in that order (each from
+its own seeded stream, :mod:`simulator.faults`); an injected alarm is 101 or 102 (chosen from
+the alarm stream), an injected miss is 103. Transport faults are left to the servers.
 
 Timing (:class:`Timing`): the move to the first target of a line (and to a single point, and
 home) takes distance / axis_speed; each further sample takes max(step / scan_speed,
@@ -357,6 +358,21 @@ class SimInstrument(Instrument):
         finally:
             self._end()
 
+    def move_axes(self, position: np.ndarray) -> None:
+        """Move the ball centre to ``position`` (3,) mm without probing (a CMM's GoTo):
+        distance / axis_speed. Raises SimAlarm 100 (not homed), 101 (outside the travel)
+        before moving, SimAborted."""
+        target = np.asarray(position, dtype=float).reshape(3)
+        if not np.isfinite(target).all():
+            raise BadInput(f"move target {tuple(target)}: expected three finite numbers")
+        self._begin("moving")
+        try:
+            self._check_ready(target[None])
+            self._wait(np.linalg.norm(target - self._position) / self.timing.axis_speed)
+            self._position = target
+        finally:
+            self._end()
+
     def probe_sample(self, probe_centre: np.ndarray, normal: np.ndarray
                      ) -> tuple[int, np.ndarray]:
         """Probe one target; returns (seq, ball centre (3,) mm). Raises SimAlarm, SimAborted."""
@@ -452,6 +468,8 @@ class SimInstrument(Instrument):
             code = (ALARM_OVERTRAVEL, ALARM_COLLISION)[self.faults.choice("alarm", 2)]
             name = "overtravel" if code == ALARM_OVERTRAVEL else "probe collision"
             self._raise(code, f"{name} at target {j} of {m} (injected)")
+        if self.faults.draw("miss"):
+            self._raise(ALARM_NO_CONTACT, f"no contact at target {j} of {m} (injected)")
 
     def _wait(self, machine_seconds: float) -> None:
         if self._abort.wait(self.timing.real(float(machine_seconds))):
