@@ -31,6 +31,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("reconstruct", "reconstruct", "Reconstruct a scan given as a points CSV."),
     ("demo", "demo", "The whole job on the embedded defaults, end to end."),
     ("report", "report", "Rebuild a stored run offline and write its report."),
+    ("correct", "correct", "Corrective machine settings from a run's form deviation."),
 ]
 
 

@@ -166,6 +166,7 @@ split into the five form terms and the residual (wear, pits, noise).</p>
 <h2>Errors at the validation lines</h2>
 {img("errors_map") or "<p>No validation lines in this scan.</p>"}
 {_run_sections(built.info) if built is not None else ""}
+{correction_section(files["report"].parent, built.run_id if built is not None else None)}
 <h2>Files</h2><ul>{links}</ul>
 <p><small>Written by toothscan {_when(datetime.datetime.now(datetime.UTC).timestamp())}.
 </small></p>
@@ -229,3 +230,37 @@ def _run_sections(info: dict[str, Any]) -> str:
 {fault_table}
 <h3>Line timings (total {total:.1f} s)</h3>
 {_table(["line", "attempt", "status", "samples", "duration / s"], timing_rows)}"""
+
+
+def correction_section(out_dir: Path, run_id: str | None) -> str:
+    """The "Correction" section, from the correction.json that ``toothscan correct`` wrote
+    for this run beside the report (empty when there is none)."""
+    import json
+
+    path = Path(out_dir) / "correction.json"
+    if run_id is None or not path.is_file():
+        return ""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return f"<h2>Correction</h2>\n<p>{html.escape(path.name)} is not readable JSON.</p>"
+    if not isinstance(data, dict) or data.get("run_id") != run_id:
+        return ""
+    rows = [[v["label"], v["unit"], f"{v['design_value']:.6g}",
+             f"{v['correction']:+.6g}" if v["kept"] else "—",
+             f"± {v['uncertainty']:.2g}" if v["kept"] else "—", v["note"] or "corrected"]
+            for v in data["variables"]]
+    forms = [[flank, f"{data['form_before'][flank]['rms_um']:.3f}",
+              f"{data['form_before'][flank]['max_um']:.3f}",
+              f"{data['form_after_predicted'][flank]['rms_um']:.3f}",
+              f"{data['form_after_predicted'][flank]['max_um']:.3f}"] for flank in data["flanks"]]
+    sv = ", ".join(f"{x:.3g}" for x in data["singular_values_um"])
+    return f"""<h2>Correction</h2>
+<p>{html.escape(data["summary"])}.</p>
+<p>Corrected design: {html.escape(Path(data["corrected_design"]).name)}. Singular values of
+the corrected set: {sv} µm of flank motion per resolution step (0.01 mm, 0.005°, 1e-5 of the
+ratio of roll); condition {data["condition"]:.3g}. Noise sigma {data["sigma_um"]:.2f} µm
+over {data["points_used"]} of {data["points"]} points (the others are worn).</p>
+{_table(["setting", "unit", "design", "correction", "uncertainty", ""], rows)}
+{_table(["flank", "form RMS before / µm", "max before / µm", "RMS after (predicted) / µm",
+         "max after (predicted) / µm"], forms)}"""

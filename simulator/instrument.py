@@ -53,6 +53,7 @@ the same sequence of calls gives the same samples bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import Counter, deque
@@ -77,6 +78,7 @@ from toothscan.simulator.faults import FaultConfig
 from toothscan.simulator.probe import Contact, touch
 from toothscan.simulator.scenarios import SIDES, Scenario, get_scenario
 from toothscan.simulator.truth import GroundTruth, TrueFlank, rotation_z
+from toothscan.simulator.wear import FormError
 
 ALARM_NOT_HOMED = 100
 ALARM_OVERTRAVEL = 101
@@ -158,6 +160,12 @@ class SimInstrument(Instrument):
     {'concave': ..., 'convex': ...} directly (any objects with the NominalFlank interface) and
     then ``design`` is not used. ``noise_um`` is σ per coordinate, µm; ``probe_radius`` mm.
 
+    ``cut`` (optional) is the design whose machine settings cut the member: its true flanks
+    are then the flanks those settings generate through the machine chain (not the design's
+    with the scenario's form error), with the scenario's wear, pits and noise on top, while
+    the identity (design hash) and every plan keep referring to ``design``. The cut design must
+    have the same blank data for the member.
+
     ``record`` holds every sample emitted, ``(seq, line_id, index, xyz)`` (line_id -1 for
     probe_point; the last :data:`RECORD_LIMIT`); ``truth`` is the :class:`GroundTruth`.
     """
@@ -174,6 +182,7 @@ class SimInstrument(Instrument):
         timing: Timing | None = None,
         *,
         flanks: Mapping[str, Any] | None = None,
+        cut: Design | None = None,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise BadInput(f"seed {seed!r}: expected an integer >= 0")
@@ -191,8 +200,13 @@ class SimInstrument(Instrument):
         self.faults = faults or FaultConfig()
         self.timing = timing or Timing()
         self.teeth = int(flanks["concave"].teeth)
-        self.true = {s: TrueFlank(flanks[s], self.scenario.deviation(seed, s)) for s in SIDES}
-        self.truth = GroundTruth(self.true, self.teeth)
+        self.cut = cut
+        if cut is None:
+            self.true = {s: TrueFlank(flanks[s], self.scenario.deviation(seed, s)) for s in SIDES}
+            self.truth = GroundTruth(self.true, self.teeth)
+        else:
+            self.true = _cut_flanks(design, cut, member, self.scenario, seed)
+            self.truth = GroundTruth(self.true, self.teeth, design=dict(flanks))
         self.record: deque[tuple[int, int, int, np.ndarray]] = deque(maxlen=RECORD_LIMIT)
         self._radius = 0.0
         self.set_probe(probe_radius)
@@ -470,6 +484,25 @@ class SimInstrument(Instrument):
         self._position = xyz
         self.record.append((seq, int(line_id), int(index), xyz))
         return seq, xyz
+
+
+def _cut_flanks(design: Design | None, cut: Design, member: str, scenario: Scenario,
+                seed: int) -> dict[str, TrueFlank]:
+    """The true flanks of a member cut with ``cut``'s settings: generated through the machine
+    chain, with the scenario's wear and pits (its polynomial form error is replaced by what
+    the settings make)."""
+    from toothscan.geometry.flank import nominal_flank
+
+    if design is None:
+        raise BadInput("simulator: a cut design needs the design it is compared with")
+    if cut.member(member).blank != design.member(member).blank:
+        raise BadInput(f"{cut.source}: the {member} blank differs from the design's "
+                       f"({design.source}): a cut design changes machine settings only")
+    out = {}
+    for side in SIDES:
+        deviation = dataclasses.replace(scenario.deviation(seed, side), form=FormError())
+        out[side] = TrueFlank(nominal_flank(cut, member=member, side=side), deviation)
+    return out
 
 
 def _batch(line_id: int, samples: list[tuple[int, int, np.ndarray]]) -> SampleBatch:

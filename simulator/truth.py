@@ -7,7 +7,10 @@ nominal normal's derivatives N_f, N_p taken by central differences (step :data:`
 normalized coordinates; their error, times d of a few µm, is far below 1e-9 mm).
 
 The nominal flank is any object with ``evaluate(face, profile, derivatives=False)``,
-``project(points)`` and ``teeth`` as described in docs/interfaces.md.
+``project(points)`` and ``teeth`` as described in docs/interfaces.md. For a member cut with
+other settings than the design's (``SimInstrument(..., cut=...)``) it is the flank those
+settings generate, and the deviation holds only the wear and pits; the ground truth then
+measures the form against the design's flank (:meth:`GroundTruth.form`).
 """
 
 from __future__ import annotations
@@ -73,11 +76,15 @@ class GroundTruth:
     """Ground truth of the simulated member, for tests and benchmarks only (never a protocol).
 
     ``side`` is 'concave' or 'convex'; ``tooth`` k is tooth 0 rotated by 2πk/teeth about z.
+    ``design`` (the design's nominal flanks) is given when the true flanks were cut with other
+    settings: the form is then their displacement from the design's flanks.
     """
 
-    def __init__(self, flanks: dict[str, TrueFlank], teeth: int) -> None:
+    def __init__(self, flanks: dict[str, TrueFlank], teeth: int,
+                 design: dict[str, Any] | None = None) -> None:
         self.flanks = flanks
         self.teeth = teeth
+        self.design = design
 
     def point(self, face: np.ndarray, profile: np.ndarray, side: str = "concave",
               tooth: int = 0) -> np.ndarray:
@@ -88,7 +95,19 @@ class GroundTruth:
     def deviation(self, face: np.ndarray, profile: np.ndarray, side: str = "concave"
                   ) -> np.ndarray:
         """Full normal deviation from nominal (form + wear + pits), mm."""
-        return self.flanks[side].deviation.evaluate(face, profile)[0]
+        if self.design is None:
+            return self.flanks[side].deviation.evaluate(face, profile)[0]
+        return self.form(face, profile, side) + self.depth(face, profile, side)
+
+    def form(self, face: np.ndarray, profile: np.ndarray, side: str = "concave") -> np.ndarray:
+        """Normal deviation of the unworn flank from the design's nominal flank, mm, at the
+        design flank's (face, profile): the scenario's form error, or for a cut member the
+        distance along the design normal to the flank the cut settings generate."""
+        if self.design is None:
+            return self.flanks[side].deviation.form.evaluate(face, profile)[0]
+        f, p = np.broadcast_arrays(np.asarray(face, float), np.asarray(profile, float))
+        points, _ = self.design[side].evaluate(f.ravel(), p.ravel())
+        return -self.flanks[side].nominal.project(points).distance.reshape(f.shape)
 
     def depth(self, face: np.ndarray, profile: np.ndarray, side: str = "concave") -> np.ndarray:
         """Wear + pit displacement, mm (<= 0)."""

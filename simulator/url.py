@@ -1,8 +1,9 @@
 """``sim://``: the in-process simulator opened from an instrument URL.
 
 ``sim://?scenario=severe&seed=1&noise_um=0.3&design=PATH&probe_radius=1&member=gear``
-``&faults=alarm=1e-3,stuck=1e-4&accel=0&scan_speed=10&sample_rate=50&axis_speed=50``
+``&cut=PATH&faults=alarm=1e-3,stuck=1e-4&accel=0&scan_speed=10&sample_rate=50&axis_speed=50``
 (every option optional; the design defaults to the shipped example ``hypoid-6x37.toml``;
+``cut`` is a design file whose machine settings cut the member instead of the design's;
 the timing options are those of :class:`~toothscan.simulator.instrument.Timing`, ``accel=0``
 runs without delays). The shell registers the scheme (``drivers`` never imports the simulator).
 """
@@ -19,7 +20,8 @@ from toothscan.simulator.faults import FaultConfig
 from toothscan.simulator.instrument import SimInstrument, Timing
 
 TIMING = ("accel", "scan_speed", "sample_rate", "axis_speed")
-OPTIONS = ("scenario", "seed", "noise_um", "design", "probe_radius", "member", "faults", *TIMING)
+OPTIONS = ("scenario", "seed", "noise_um", "design", "probe_radius", "member", "cut", "faults",
+           *TIMING)
 
 
 def open_sim(url: str) -> SimInstrument:
@@ -46,6 +48,8 @@ def open_sim(url: str) -> SimInstrument:
             key: parsed.number(key, getattr(defaults, key) or 0.0,
                                0.0 if key == "accel" else 1e-6, 1e9) for key in TIMING})
     design = load_design(o.get("design") or str(example(DEFAULT_DESIGN)))
+    if o.get("cut"):
+        options["cut"] = load_design(o["cut"])
     sim = SimInstrument(design, **options)
     sim.url = url
     return sim

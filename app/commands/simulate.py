@@ -39,10 +39,13 @@ from toothscan.geometry.errors import BadInput
               help="Fault rates, e.g. corrupt=1e-3,drop=1e-3,delay=1e-3,delay_s=0.2.")
 @click.option("--accel", default=1.0, show_default=True, type=click.FloatRange(0.0),
               help="Timing: 1 real time, larger faster, 0 no delays.")
+@click.option("--cut-with", "cut_path", type=click.Path(path_type=Path), default=None,
+              help="Design file whose machine settings cut the member (a mis-set machine); "
+                   "plans and identity keep referring to --design.")
 def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um: float,
              probe_radius: float, serial: tuple[str, ...], modbus_tcp: tuple[str, ...],
              modbus_rtu: tuple[str, ...], unit: int, baud: int, no_pacing: bool, faults: str,
-             accel: float) -> None:
+             accel: float, cut_path: Path | None) -> None:
     """Serve a simulated instrument; print one endpoint per line; stop on SIGINT or SIGTERM."""
     from toothscan.simulator.faults import FaultConfig
     from toothscan.simulator.instrument import SimInstrument, Timing
@@ -53,7 +56,8 @@ def simulate(design_path: Path, scenario: str, seed: int, member: str, noise_um:
     config = FaultConfig.parse(faults, seed=seed)
     inst = SimInstrument(load_design(design_path), scenario=scenario, seed=seed,
                          noise_um=noise_um, probe_radius=probe_radius, member=member,
-                         faults=config, timing=Timing(accel=accel or None))
+                         faults=config, timing=Timing(accel=accel or None),
+                         cut=load_design(cut_path) if cut_path else None)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     servers = SimServers(inst, faults=config, baud=baud, pacing=not no_pacing, unit=unit)
