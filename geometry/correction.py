@@ -26,7 +26,7 @@ refitted (as the form split of the reconstruction does). Then:
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,6 +55,8 @@ DIAL = {"mm": 1e-5, "deg": 1e-6, "ratio": 1e-8}
 MIN_POINTS_PER_VARIABLE = 3
 IRLS_STEPS = 10
 NEWTON_STEPS = 4
+NEWTON_TOL = 1e-5
+"""mm: Gauss-Newton stops when its step moves the flank less than this."""
 RCOND = 1e-10
 
 
@@ -294,10 +296,12 @@ def _envelope(a: np.ndarray, d: np.ndarray, w: np.ndarray, sigma: float
 
 def fit_correction(design: Design, member: str, data: Sequence[FlankData],
                    names: Sequence[str], free: Sequence[str] = (),
-                   noise: float | None = None) -> Correction:
+                   noise: float | None = None,
+                   flanks: Mapping[str, NominalFlank] | None = None) -> Correction:
     """The correction of ``member`` that best explains the measured ``data`` (one entry per
     flank) with the variables ``names`` (priority order); ``noise`` is a first estimate of
-    the measurement's noise sigma, mm (then taken from the residuals above the fit)."""
+    the measurement's noise sigma, mm (then taken from the residuals above the fit);
+    ``flanks`` the design's nominal flanks of the member if already built."""
     m = design.member(member)
     sides = [fd.side for fd in data]
     unks = unknowns(m, sides, names, free)
@@ -306,7 +310,8 @@ def fit_correction(design: Design, member: str, data: Sequence[FlankData],
         raise BadInput(f"{n_points} measured points for {len(unks)} unknowns "
                        f"({', '.join(u.label for u in unks)}): need at least "
                        f"{MIN_POINTS_PER_VARIABLE * len(unks)}")
-    flanks = {fd.side: nominal_flank(design, member, fd.side) for fd in data}
+    flanks = {fd.side: (flanks or {}).get(fd.side) or nominal_flank(design, member, fd.side)
+              for fd in data}
     feet = {fd.side: flanks[fd.side].evaluate(fd.face, fd.profile)[0] for fd in data}
     resolution = np.array([u.resolution for u in unks])
     a = _matrix(flanks, data, unks) * resolution
@@ -328,7 +333,7 @@ def fit_correction(design: Design, member: str, data: Sequence[FlankData],
         step = _solve(ak, d - explained, w)
         x, explained, steps = x + step, explained + ak @ step, steps + 1
         w = _one_sided(d - explained, sigma)
-        if steps == NEWTON_STEPS or np.max(np.abs(step)) < 1e-4:
+        if steps == NEWTON_STEPS or np.max(np.abs(ak @ step)) < NEWTON_TOL:
             break
     return _finish(member, sides, data, unks, estimates, keep, a, x, d, explained, w, steps)
 

@@ -48,10 +48,16 @@ def turn_z(v: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
                     -1)
 
 
+def skew(w: np.ndarray) -> np.ndarray:
+    """The matrix K of w x: w x v = v @ K.T for vectors v (..., 3) (one matrix product,
+    much faster than np.cross for a fixed w)."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
 def turn_axis(v: np.ndarray, axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
     """Vectors (..., 3) turned about a fixed unit axis by angles (...,) (Rodrigues)."""
     c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
-    return v * c + np.cross(axis, v) * s + np.outer(v @ axis, axis).reshape(v.shape) * (1 - c)
+    return v * c + (v @ skew(axis).T) * s + np.outer(v @ axis, axis).reshape(v.shape) * (1 - c)
 
 
 def rot_x(angle: float) -> np.ndarray:
@@ -101,6 +107,11 @@ class Machine:
         s = self.settings
         return (s.machine_center_to_back * self.work_axis
                 + np.array([0.0, self.hand * s.blank_offset, s.sliding_base]))
+
+    @cached_property
+    def apex_velocity(self) -> np.ndarray:
+        """u x a: the velocity term of the offset work axis, per unit work rate."""
+        return np.cross(self.work_axis, self.root_apex_machine)
 
     @cached_property
     def machine_to_member(self) -> np.ndarray:
@@ -156,7 +167,7 @@ class Machine:
         """Velocity of the cutter point relative to the work, machine frame, per unit work rate."""
         u = self.work_axis
         w = self.settings.ratio_of_roll * np.array([0.0, 0.0, 1.0]) - u
-        return np.cross(w, r_m) + np.cross(u, self.root_apex_machine)
+        return r_m @ skew(w).T + self.apex_velocity
 
     def generating_contact(self, theta: np.ndarray, phi: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -174,8 +185,9 @@ class Machine:
         n = turn_z(n_t @ rot, phi)
         u = self.work_axis
         w = self.settings.ratio_of_roll * np.array([0.0, 0.0, 1.0]) - u
-        c0 = np.einsum("...i,...i->...", n, np.cross(w, r0) + np.cross(u, self.root_apex_machine))
-        c1 = np.einsum("...i,...i->...", n, np.cross(w, r1))
+        kw = skew(w).T
+        c0 = np.einsum("...i,...i->...", n, r0 @ kw + self.apex_velocity)
+        c1 = np.einsum("...i,...i->...", n, r1 @ kw)
         s = -c0 / c1
         return r0 + s[..., None] * r1, n, s
 
