@@ -71,7 +71,7 @@ def closed_loop(design: Design, plan: ScanPlan, store: RunStore,
         total[key] = total.get(key, 0.0) + change
     recut, _ = changed_design(design, plan.member, total)
     run2, sim2 = scan_cut(design, recut, plan, store, scenario, seed + 1000)
-    again = form_of(measured(store, run2, design=design)[3])
+    again = form_of(measured(store, run2, design=design).rebuilt)
     sides = rc.correction.sides
     return Loop(rc, _worst(rc.form_before), _worst(again),
                 true_form_um(sim, sides), true_form_um(sim2, sides))

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from toothscan.acquisition.store import RunStore
-from toothscan.geometry.correction import Correction, FlankData, fit_correction
+from toothscan.geometry.correction import Correction, FlankData, fit_correction, unknowns
 from toothscan.geometry.design import Design
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.variables import changed_design, default_variables, value
@@ -71,11 +71,24 @@ def _sides(info: dict[str, Any], flank: str | None) -> list[tuple[int, str]]:
     return chosen
 
 
+@dataclass
+class Measured:
+    """A stored run rebuilt for a correction: its design and member, the (tooth, flank)
+    reconstructions, and the variables asked (validated before any rebuild)."""
+
+    run_id: str
+    design: Design
+    member: str
+    rebuilt: list[Rebuilt]
+    variables: list[str]
+
+
 def measured(store: RunStore, run: str, design_path: str | Path | None = None,
              member: str | None = None, flank: str | None = None,
-             design: Design | None = None) -> tuple[str, Design, str, list[Rebuilt]]:
-    """Run id, design, member and the rebuilt (tooth, flank) reconstructions of a run (the
-    design from ``design``, else the file ``design_path``, else the run's shipped example)."""
+             design: Design | None = None, variables: Sequence[str] | None = None,
+             free: Sequence[str] = ()) -> Measured:
+    """Rebuild the run's flanks (the design from ``design``, else the file ``design_path``,
+    else the run's shipped example); ``variables`` default to every setting it holds."""
     run_id = store.resolve(run)
     info = store.run(run_id)
     if design is not None and info["design_hash"] and design.hash != info["design_hash"]:
@@ -88,9 +101,14 @@ def measured(store: RunStore, run: str, design_path: str | Path | None = None,
     run_member = (info.get("plan") or {}).get("member", "gear")
     if member is not None and member != run_member:
         raise BadInput(f"run {run_id} measured the {run_member}, not the {member}")
+    combos = _sides(info, flank)
+    sides = sorted({side for _, side in combos})
+    names = list(variables) if variables else default_variables(design.member(run_member),
+                                                                 sides)
+    unknowns(design.member(run_member), sides, names, free)
     rebuilt = [rebuild(store, run_id, tooth=tooth, flank=side, design=design)
-               for tooth, side in _sides(info, flank)]
-    return run_id, design, run_member, rebuilt
+               for tooth, side in combos]
+    return Measured(run_id, design, run_member, rebuilt, names)
 
 
 def _flank_data(rebuilt: Sequence[Rebuilt]) -> list[FlankData]:
@@ -121,12 +139,11 @@ def correct_run(store: RunStore, run: str, design_path: str | Path | None = None
     """Rebuild the run's flanks and fit the correction (docs/closed-loop.md)."""
     from toothscan.reconstruct.deviations import split_form
 
-    run_id, design, member, rebuilt = measured(store, run, design_path, member, flank, design)
+    m = measured(store, run, design_path, member, flank, design, variables, free)
+    run_id, design, member, rebuilt = m.run_id, m.design, m.member, m.rebuilt
     data = _flank_data(rebuilt)
-    names = list(variables) if variables else default_variables(
-        design.member(member), [fd.side for fd in data])
     noise = max(b.result.summary["sigma_um"] for b in rebuilt) / UM
-    corr = fit_correction(design, member, data, names, free, noise)
+    corr = fit_correction(design, member, data, m.variables, free, noise)
     before, after, resid = form_of(rebuilt), {}, {}
     for fd in data:
         on = corr.side_of_point == fd.side
