@@ -4,13 +4,16 @@ cut by a mis-set machine, the closed loop end to end, the report section and bad
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.acquisition.helpers import cli
+from tests.acquisition.helpers import ROOT, cli
 from toothscan.acquisition.store import RunStore
 from toothscan.closed_loop import closed_loop, scan_cut
 from toothscan.correct import correct_run
@@ -203,3 +206,39 @@ def test_the_loop_keeps_the_truth_honest(tmp_path):
     assert np.sqrt(np.mean((d - true) ** 2)) < 0.5e-3
     assert rc.form_before["convex"].rms_um == pytest.approx(
         np.sqrt(np.mean(true**2)) * 1e3, rel=0.02)
+
+
+def test_simulate_serves_a_part_cut_with_other_settings(capsys, tmp_path):
+    """``toothscan simulate --cut-with`` over Modbus TCP, scanned and corrected by the tool:
+    the correction undoes the radial setting the cut file changed."""
+    cut = tmp_path / "cut.toml"
+    cut.write_text(changed_design(DESIGN, "gear", {(s, "radial_setting"): 0.05
+                                                   for s in ("concave", "convex")})[1])
+    plan = tmp_path / "plan.json"
+    contact_line_plan(DESIGN, "convex", lines=6, points=12).save(plan)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "toothscan.cli", "simulate", "--design", str(DESIGN_PATH),
+         "--cut-with", str(cut), "--scenario", "new", "--modbus-tcp", "127.0.0.1:0",
+         "--accel", "0"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = server.stdout.readline()
+        assert line.startswith("modbus-tcp: 127.0.0.1:"), server.stderr.read()
+        db = tmp_path / "runs.db"
+        code, out, err = cli(capsys, "scan", "--plan", str(plan), "--instrument",
+                             f"modbus+tcp://{line.split(': ', 1)[1].strip()}", "--db", str(db))
+        assert code == 0, err
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.communicate(timeout=20)
+    assert server.returncode == 0
+    code, out, err = cli(capsys, "correct", out.splitlines()[0], "--db", str(db), "--variables",
+                         "radial_setting", "-o", str(tmp_path / "corrected.toml"))
+    assert code == 0, err
+    data = json.loads((tmp_path / "correction.json").read_text())
+    assert data["variables"][0]["correction"] == pytest.approx(-0.05, abs=1e-3)
+    bad = subprocess.run([sys.executable, "-m", "toothscan.cli", "simulate", "--design",
+                          str(DESIGN_PATH), "--cut-with", str(tmp_path / "none.toml"),
+                          "--modbus-tcp", "127.0.0.1:0"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "none.toml: no such file" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
