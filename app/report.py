@@ -246,6 +246,14 @@ def correction_section(out_dir: Path, run_id: str | None) -> str:
         return f"<h2>Correction</h2>\n<p>{html.escape(path.name)} is not readable JSON.</p>"
     if not isinstance(data, dict) or data.get("run_id") != run_id:
         return ""
+    try:
+        return _correction_html(data)
+    except (KeyError, TypeError, ValueError, IndexError):
+        return (f"<h2>Correction</h2>\n<p>{html.escape(path.name)} is not a correction "
+                "written by toothscan correct.</p>")
+
+
+def _correction_html(data: dict[str, Any]) -> str:
     rows = [[v["label"], v["unit"], f"{v['design_value']:.6g}",
              f"{v['correction']:+.6g}" if v["kept"] else "—",
              f"± {v['uncertainty']:.2g}" if v["kept"] else "—", v["note"] or "corrected"]

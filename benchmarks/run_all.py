@@ -112,6 +112,20 @@ GOALS = [
      {"scenario": "severe", "method": "toothscan"}, "mean normal"),
     ("severe: max normal error at validation lines <= 2 µm", "reconstruct_accuracy",
      {"scenario": "severe", "method": "toothscan"}, "max normal"),
+    ("closed loop, gear: form after <= 10 % of before (worst of 20 seeds)", "correction_worst",
+     {"member": "gear", "scenario": "new"}, "after/before"),
+    ("closed loop, gear: form after < 0.5 µm RMS (worst of 20 seeds)", "correction_worst",
+     {"member": "gear", "scenario": "new"}, "after RMS µm"),
+    ("closed loop, pinion: form after <= 10 % of before (worst of 20 seeds)",
+     "correction_worst", {"member": "pinion", "scenario": "new"}, "after/before"),
+    ("closed loop, pinion: form after < 0.5 µm RMS (worst of 20 seeds)", "correction_worst",
+     {"member": "pinion", "scenario": "new"}, "after RMS µm"),
+    ("closed loop, severe wear: form after <= 10 % of before (gear, worst)",
+     "correction_worst", {"member": "gear", "scenario": "severe"}, "after/before"),
+    ("closed loop, severe wear: form after <= 10 % of before (pinion, worst)",
+     "correction_worst", {"member": "pinion", "scenario": "severe"}, "after/before"),
+    ("sensitivity matrix, 10 variables, 17 x 31 points, + solve < 2 s (pinion)",
+     "correction_speed", {"member": "pinion", "what": "matrix + solve"}, "time s"),
 ]
 
 

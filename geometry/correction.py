@@ -13,8 +13,8 @@ refitted (as the form split of the reconstruction does). Then:
    makes.
 2. Variables are taken in the order asked; one is kept when, with it, every kept variable is
    still resolved: its noise uncertainty is at most one resolution step. A variable that is
-   not is *merged*: its effect is a near-combination of the kept ones (named
-   with how alike they are), which carry it; one without effect on the measured points is
+   not is *merged*: its effect is a near-combination of the kept ones (named, with how far
+   their effects are apart), which carry it; one without effect on the measured points is
    dropped. So nearly collinear settings never get large opposite corrections.
 3. The kept set is solved by truncated SVD (the singular values are reported), then refined
    by Gauss-Newton on the exact flanks: each step regenerates the flanks the estimated

@@ -113,6 +113,14 @@ def test_the_report_gains_a_correction_section(capsys, loop_dir):
                        "-o", str(loop_dir / "plain"))
     assert code == 0, err
     assert "<h2>Correction</h2>" not in (loop_dir / "plain" / "report.html").read_text()
+    broken = loop_dir / "broken"
+    broken.mkdir()
+    (broken / "correction.json").write_text(json.dumps({"run_id": data["run_id"]}))
+    code, _, err = cli(capsys, "report", data["run_id"], "--db", str(db), "--flank", "convex",
+                       "-o", str(broken))
+    assert code == 0, err
+    assert "is not a correction written by toothscan correct" in (
+        broken / "report.html").read_text()
     other = json.loads((loop_dir / "second" / "correction.json").read_text())["run_id"]
     code, _, err = cli(capsys, "report", other, "--db", str(db), "--flank", "concave",
                        "-o", str(loop_dir / "first"))
@@ -242,3 +250,16 @@ def test_simulate_serves_a_part_cut_with_other_settings(capsys, tmp_path):
                          text=True, timeout=60)
     assert bad.returncode == 2 and "none.toml: no such file" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_every_tooth_of_a_flank_goes_into_one_fit(tmp_path):
+    plan = contact_line_plan(DESIGN, "both", lines=4, points=8, teeth=(0, 5))
+    cut, _ = changed_design(DESIGN, "gear", ERROR)
+    with RunStore(tmp_path / "runs.db") as store:
+        run, _ = scan_cut(DESIGN, cut, plan, store, "new", 4)
+        rc = correct_run(store, run)
+    assert sorted((b.tooth, b.flank) for b in rc.rebuilt) == [
+        (0, "concave"), (0, "convex"), (5, "concave"), (5, "convex")]
+    assert len(rc.correction.d) == sum(len(b.result.deviation.d) for b in rc.rebuilt)
+    radial = next(e for e in rc.correction.kept if e.unknown.name == "radial_setting")
+    assert radial.correction == pytest.approx(-0.06, abs=5 * radial.uncertainty + 2e-3)
