@@ -12,7 +12,6 @@ leaves. :func:`write_correction` writes the corrected design and ``correction.js
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -241,10 +240,12 @@ def write_correction(rc: RunCorrection, corrected: str | Path, source: str) -> d
     if path.is_dir():
         raise BadInput(f"{path}: is a directory, expected the corrected design's file name")
     _, text = changed_design(rc.design, rc.member, rc.correction.changes(), header(rc, source))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
     report = path.parent / CORRECTION_JSON
-    data = to_json(rc, path)
-    report.write_text(json.dumps(data, indent=1, allow_nan=False,
-                                 default=lambda x: None if not math.isfinite(x) else x))
+    data = json.dumps(to_json(rc, path), indent=1, allow_nan=False)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        report.write_text(data)
+    except OSError as exc:
+        raise BadInput(f"{exc.filename or path}: cannot write: {exc.strerror or exc}") from None
     return {"design": path, "correction": report}

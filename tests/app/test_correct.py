@@ -148,14 +148,16 @@ def tiny_run(loop_dir) -> tuple[Path, str]:
     (["--design", str(example("spiral-bevel-38x51.toml"))], "is not the run's design"),
     (["--design", "CORRUPT"], "not valid TOML"),
     ([], "16 measured points for 8 unknowns"),
+    (["-o", "/proc/no/such/dir/c.toml", "--variables", "radial_setting"], "cannot write"),
 ])
 def test_bad_input_is_one_line_and_exit_2(capsys, tiny_run, tmp_path, args, message):
     db, run = tiny_run
     if "CORRUPT" in args:
         (tmp_path / "corrupt.toml").write_text("[gear\nteeth = 37\n")
         args = [a.replace("CORRUPT", str(tmp_path / "corrupt.toml")) for a in args]
-    code, out, err = cli(capsys, "correct", run, "--db", str(db), "-o",
-                         str(tmp_path / "c.toml"), *args)
+    if "-o" not in args:
+        args = ["-o", str(tmp_path / "c.toml"), *args]
+    code, out, err = cli(capsys, "correct", run, "--db", str(db), *args)
     assert code == 2 and message in err, err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "c.toml").exists()
