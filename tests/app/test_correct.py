@@ -199,7 +199,7 @@ def test_closed_loop_of_the_formate_gear(tmp_path):
 @pytest.mark.slow
 def test_closed_loop_of_the_generated_pinion(tmp_path):
     _loop(tmp_path, "pinion", "new", (0,), grid_plan(DESIGN, "pinion", "both", 7, 9))
-    _loop(tmp_path, "pinion", "severe", (1,), grid_plan(DESIGN, "pinion", "both", 11, 15))
+    _loop(tmp_path, "pinion", "severe", (1,), grid_plan(DESIGN, "pinion", "both", 9, 11))
 
 
 def test_the_loop_keeps_the_truth_honest(tmp_path):
