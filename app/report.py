@@ -4,8 +4,9 @@
 Design and plan summary with the plan picture, the deviation topography (face x profile, µm)
 with the five form terms, the wear segmentation with its area ratio, the comparison table in
 the form of the source paper's Table 4 (docs/reconstruction.md, Source), the error plots,
-and, for a stored run, its sessions, faults and line timings. It sits beside the
-reconstruction's data files (model.json, mesh.ply, ...) and links them.
+and, for a stored run, its sessions, faults and line timings, and the correction that
+``toothscan correct`` wrote beside the report for that run (:func:`correction_section`). It
+sits beside the reconstruction's data files (model.json, mesh.ply, ...) and links them.
 """
 
 from __future__ import annotations
