@@ -11,6 +11,9 @@ vertices' mean true wear depth exceeds 1 µm).
 
 Goals: toothscan beats the baseline in every scenario; severe: max normal error at the
 validation lines <= 2 µm, mean <= 0.7 µm (the source paper: Δe 3.57 µm max, 2.42 µm mean).
+Form terms (reconstruct.deviations.unworn_form) against the simulator's: on ``new`` every term
+within 0.1 µm, on mild / severe / pitted within 20 % or 0.2 µm (the larger); the second form
+table repeats this over seeds 1-8 (other parts: other form errors and wear bands).
 
 Run: ``.venv/bin/python benchmarks/bench_reconstruct_accuracy.py``; writes
 benchmarks/out/reconstruct_accuracy.md.
@@ -64,13 +67,49 @@ def scan_lines(sim: SimInstrument, lines: list) -> Scan:
                             np.concatenate(nrm), source="simulator", min_lines=1)
 
 
+SCENARIOS = ("new", "mild", "severe", "pitted")
+SEEDS = range(1, 9)
+
+
+def form_bound(scenario: str, true_um: float) -> float:
+    """The goal for one form term, µm: 0.1 on new, else 20 % of the term or 0.2 µm."""
+    return 0.1 if scenario == "new" else max(0.2, 0.2 * abs(true_um))
+
+
+def form_errors(sim: SimInstrument, got_um: dict[str, float], scenario: str
+                ) -> tuple[list[float], list[float], float]:
+    """Simulator truth and found terms (µm), and the worst error / bound ratio."""
+    true = sim.truth.flanks[SIDE].deviation.form
+    t = [1e3 * getattr(true, name) for name, _ in FORM]
+    g = [got_um[key] for _, key in FORM]
+    worst = max(abs(b - a) / form_bound(scenario, a) for a, b in zip(t, g, strict=True))
+    return t, g, worst
+
+
+def form_over_seeds(design, plan, flank) -> list[list[str]]:
+    """Per scenario: how many seeds meet the form goal, and the worst error / bound."""
+    rows = []
+    for scenario in SCENARIOS:
+        ratios = []
+        for seed in SEEDS:
+            sim = SimInstrument(design, scenario, seed=seed, noise_um=0.3, probe_radius=RADIUS,
+                                timing=Timing(accel=None))
+            sim.home()
+            build = scan_lines(sim, [plan.lines[i] for i in BUILD])
+            res = reconstruct(build, RADIUS, flank, None, None, Options())
+            ratios.append(form_errors(sim, res.summary["form_terms_um"], scenario)[2])
+        rows.append([scenario, f"{sum(r <= 1 for r in ratios)} / {len(ratios)}",
+                     f"{max(ratios):.2f}", f"{np.median(ratios):.2f}"])
+    return rows
+
+
 def main() -> None:
     design = load_design(DESIGN)
     plan = contact_line_plan(design, SIDE, lines=33, points=31, probe_radius=RADIUS)
     flank = nominal_flank(design, "gear", SIDE)
     rows, form_rows = [], []
     fmt = "{:.2f}".format
-    for scenario in ("mild", "severe", "pitted"):
+    for scenario in SCENARIOS:
         sim = SimInstrument(design, scenario, seed=1, noise_um=0.3, probe_radius=RADIUS,
                             timing=Timing(accel=None))
         sim.home()
@@ -93,10 +132,12 @@ def main() -> None:
                 else []
             methods.append((name, res.summary["toothscan"], f"{iou:.2f}"))
             if first:
-                true = sim.truth.flanks[SIDE].deviation.form
-                got = res.summary["form_terms_um"]
-                form_rows.append([scenario] + [
-                    f"{1e3 * getattr(true, t):.2f} / {got[k]:.2f}" for t, k in FORM])
+                t, g, worst = form_errors(sim, res.summary["form_terms_um"], scenario)
+                bound = "0.1 µm" if scenario == "new" else "20 % or 0.2 µm"
+                status = "met" if worst <= 1 else "MISSED"
+                form_rows.append([scenario] + [f"{a:.2f} / {b:.2f}" for a, b in
+                                               zip(t, g, strict=True)]
+                                 + [f"{worst:.2f}", f"{bound}: {status}"])
             first = False
             for label, s, iou_txt in methods:
                 rows.append([scenario, label, str(s["points"]), str(s["meshes"]),
@@ -113,8 +154,13 @@ def main() -> None:
                  "max Δe", "mean normal", "max normal", "mean true", "max true",
                  "mean true (dense)", "max true (dense)", "IoU"], rows)
     write_table("reconstruct_form_terms",
-                "Form terms, µm at the flank edge: simulator truth / toothscan",
-                ["scenario"] + [k for _, k in FORM], form_rows)
+                "Form terms, µm at the flank edge: simulator truth / toothscan (seed 1)",
+                ["scenario"] + [k for _, k in FORM] + ["worst error / bound", "goal"],
+                form_rows)
+    write_table("reconstruct_form_seeds",
+                f"Form terms over seeds {SEEDS.start}-{SEEDS.stop - 1}: worst term error / bound",
+                ["scenario", "seeds meeting the goal", "worst", "median"],
+                form_over_seeds(design, plan, flank))
 
 
 if __name__ == "__main__":

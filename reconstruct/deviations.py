@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+import scipy.sparse as sp
 
 from toothscan.geometry.flank import Projection
 from toothscan.reconstruct.nurbs import NurbsSurface, averaged_knots, fit_scattered
@@ -98,7 +99,9 @@ def against_best_fit(points: np.ndarray, uv: np.ndarray, orient: np.ndarray,
 def form_basis(face: np.ndarray, profile: np.ndarray) -> np.ndarray:
     """Columns (each coefficient is mm at the flank edge): offset, pressure angle (p),
     spiral angle (f), profile crowning (1/3 - p^2, centre minus edge), lengthwise crowning
-    (1/3 - f^2), twist (f p)."""
+    (1/3 - f^2), twist (f p). The simulator's form error (simulator/wear.py) is the same
+    polynomial in the same coordinates; docs/reconstruction.md §4.9 says where each term is
+    read on the flank and its sign."""
     f, p = face, profile
     return np.stack([np.ones_like(f), p, f, 1.0 / 3.0 - p * p, 1.0 / 3.0 - f * f, f * p],
                     axis=1)
@@ -123,3 +126,68 @@ def split_form(face: np.ndarray, profile: np.ndarray, d: np.ndarray,
         if sigma is not None:
             w = np.where(d - a @ coef < -2.0 * sigma, 0.01, 1.0)
     return dict(zip(FORM_TERMS, map(float, coef), strict=True)), a @ coef
+
+
+UNWORN_K = 3.0
+"""Noise sigmas of the smoothed residual below which a point counts as worn in
+:func:`unworn_form`."""
+MIN_UNWORN = 24
+"""Fewest points :func:`unworn_form` fits the six form terms on."""
+
+
+@dataclass
+class FormFit:
+    """The form terms of the unworn flank: coefficients (mm at the flank edge), the form
+    part of d at every point (mm), the points the final fit used, and how it got there."""
+
+    terms: dict[str, float]
+    form: np.ndarray
+    unworn: np.ndarray
+    iterations: int
+    method: str
+
+
+def smoothing_operator(faces: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Mean over each vertex and its mesh neighbours (a sparse (n, n) matrix), and the factor
+    by which it shrinks independent noise (1 / sqrt(neighbourhood size))."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.concatenate([e, e[:, ::-1], np.repeat(np.arange(n), 2).reshape(-1, 2)])
+    a = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    a.data[:] = 1.0  # duplicate edges (two triangles share one) summed: count once
+    size = np.asarray(a.sum(axis=1)).ravel()
+    return sp.diags(1.0 / size) @ a, 1.0 / np.sqrt(size)
+
+
+def unworn_form(face: np.ndarray, profile: np.ndarray, d: np.ndarray, faces: np.ndarray,
+                sigma: float, k: float = UNWORN_K, iterations: int = 30) -> FormFit:
+    """Form terms of the unworn flank, fitted on the points that no wear reaches.
+
+    Wear only removes material, and it fades out smoothly at the edges of a wear region:
+    points there lie below the unworn form by less than the noise, one by one, but not on
+    average. Starting from the one-sided envelope (:func:`split_form`), a point counts as worn
+    when the mean residual over it and its mesh neighbours lies more than ``k`` times that
+    mean's noise (sigma / sqrt(neighbourhood size)) below the form; the form is refitted by
+    least squares on the other points, until the set stops changing. A fit on every point
+    not flagged by single-point residuals (the one-sided envelope) takes in the faint edges
+    of a wide wear band and reads them as less crowning (1.5 µm cut, 0.3-0.7 µm found).
+    With fewer than :data:`MIN_UNWORN` points left, the one-sided envelope is kept.
+    """
+    a = form_basis(face, profile)
+    terms, form = split_form(face, profile, d, None, sigma)
+    if len(d) < MIN_UNWORN:
+        return FormFit(terms, form, np.ones(len(d), dtype=bool), 0, "one-sided envelope")
+    smooth, gain = smoothing_operator(faces, len(d))
+    worn = np.zeros(len(d), dtype=bool)
+    seen: set[bytes] = set()
+    steps = 0
+    while steps < iterations:
+        flagged = smooth @ (d - form) < -k * sigma * gain
+        key = np.packbits(flagged).tobytes()
+        if np.array_equal(flagged, worn) or key in seen or (~flagged).sum() < MIN_UNWORN:
+            break
+        seen.add(key)
+        worn, steps = flagged, steps + 1
+        form = a @ np.linalg.lstsq(a[~worn], d[~worn], rcond=None)[0]
+    coef = np.linalg.lstsq(a[~worn], d[~worn], rcond=None)[0]
+    return FormFit(dict(zip(FORM_TERMS, map(float, coef), strict=True)), a @ coef, ~worn,
+                   steps, "least squares on the unworn points")

@@ -22,11 +22,12 @@ from toothscan.reconstruct.deviations import (
     FORM_TERMS,
     DeviationSurface,
     Flank,
+    FormFit,
     against_best_fit,
     against_nominal,
     form_basis,
     robust_fit,
-    split_form,
+    unworn_form,
 )
 from toothscan.reconstruct.fairing import fair_surface
 from toothscan.reconstruct.local_interpolation import local_interpolation
@@ -286,16 +287,16 @@ def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
 
 
 def segment_surface(comp: Compensated, dev: DeviationSurface, opts: Options,
-                    sigma: float) -> Segmentation:
+                    sigma: float, form: FormFit | None = None) -> Segmentation:
     """Segmentation of the measured mesh by ``opts.segmentation``. The improved variant grows
-    on the deviation from the unworn envelope (the one-sided form fit), which leaves the
-    unworn flank flat at zero and the wear as depressions."""
+    on the deviation from the unworn form (``form``, else :func:`unworn_form` of ``dev``),
+    which leaves the unworn flank flat at zero and the wear as depressions."""
     method = "improved" if opts.segmentation == "auto" else opts.segmentation
     if method == "papers":
         return segment_papers(comp.points, comp.faces, opts.papers_angle)
     if method == "improved":
-        _, envelope = split_form(dev.face, dev.profile, dev.d, None, sigma)
-        return segment_improved(dev.st, dev.d - envelope, comp.faces, sigma,
+        form = form or unworn_form(dev.face, dev.profile, dev.d, comp.faces, sigma)
+        return segment_improved(dev.st, dev.d - form.form, comp.faces, sigma,
                                 vertices=comp.points, quadratic=False, k_dist=3.0)
     raise BadInput(f"segmentation method {opts.segmentation!r}: use auto, improved or papers")
 
@@ -320,9 +321,10 @@ def build_surface(
     dev = (against_nominal(comp.points, flank) if flank is not None
            else against_best_fit(comp.points, uv, orient))
     sigma = max(noise_sigma(dev.d, scan.offsets), 1e-5)
-    seg = segment_surface(comp, dev, opts, sigma)
+    form_fit = unworn_form(dev.face, dev.profile, dev.d, comp.faces, sigma)
+    terms, form = form_fit.terms, form_fit.form
+    seg = segment_surface(comp, dev, opts, sigma, form_fit)
     wear_v = seg.wear_vertices(comp.faces, len(comp.points))
-    terms, form = split_form(dev.face, dev.profile, dev.d, ~wear_v, sigma)
 
     if opts.parametrization not in ("auto", "chord", "nominal"):
         raise BadInput(f"parametrization {opts.parametrization!r}: use auto, chord or nominal")
@@ -349,6 +351,8 @@ def build_surface(
         "segmentation": {"method": seg.method, "area_ratio": seg.area_ratio,
                          **{k: float(v) for k, v in seg.thresholds.items()}},
         "form_terms_um": {k: v * UM for k, v in terms.items()},
+        "form_fit": {"method": form_fit.method, "points": int(form_fit.unworn.sum()),
+                     "iterations": form_fit.iterations},
         "reference": dev.reference,
         "control_net": list(model.shape),
         "parametrization": "nominal" if nominal_uv else "chord",
