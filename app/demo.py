@@ -26,7 +26,7 @@ from toothscan.geometry.flank import nominal_flank
 from toothscan.geometry.planning import contact_line_plan
 from toothscan.instruments import connect_instrument
 from toothscan.rebuild import rebuild
-from toothscan.report import write_report
+from toothscan.report import ReportSettings, write_report
 from toothscan.run import run_scan
 
 if TYPE_CHECKING:
@@ -92,8 +92,10 @@ def add_ground_truth(result: Result, validation: Scan | None, sim: SimInstrument
 def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validation: int = 4,
              scenario: str = "severe", seed: int = 1, accel: float | None = 20.0,
              probe_radius: float = 1.0, progress: bool = True,
-             say: Callable[[str], None] = print) -> DemoResult:
-    """Run the whole job; returns what it did and where it wrote it."""
+             say: Callable[[str], None] = print,
+             settings: ReportSettings | None = None) -> DemoResult:
+    """Run the whole job; returns what it did and where it wrote it (``files`` carries the
+    verdict when ``settings`` hold a tolerance)."""
     from toothscan.live import LiveReconstruction
     from toothscan.simulator.instrument import SimInstrument, Timing
     from toothscan.simulator.serve import SimServers
@@ -148,7 +150,7 @@ def run_demo(out_dir: str | Path, *, lines: int = 17, points: int = 31, validati
         built = rebuild(store, run.run_id, design=design)
         diff = model_difference(live.result.model, built.result.model)
         add_ground_truth(built.result, live.scan(validation=True), sim, flank)
-        files = write_report(built.result, out, built=built)
+        files = write_report(built.result, out, built=built, settings=settings)
     clock["offline_s"] = time.perf_counter() - t2
     files["db"], files["jsonl"], files["plan"] = db, out / "run.jsonl", out / "plan.json"
     clock["total_s"] = time.perf_counter() - t0

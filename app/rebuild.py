@@ -32,6 +32,7 @@ class Rebuilt:
     design: Design | None
     result: Result
     validation: set[int]
+    nominal: NominalFlank | None = None
 
 
 def find_design(design_hash: str) -> Design | None:
@@ -64,19 +65,36 @@ def rebuild(store: RunStore, run: str, design_path: str | Path | None = None,
             tooth: int | None = None, flank: str | None = None,
             design: Design | None = None) -> Rebuilt:
     """Reconstruct one (tooth, flank) of a stored run exactly as the live consumer did."""
-    from toothscan.live import reconstruct_documents
+    builts = rebuild_all(store, run, design_path, tooth, flank, design)
+    if len(builts) != 1:
+        combos = [(b.tooth, b.flank) for b in builts]
+        raise BadInput(f"run {builts[0].run_id}: several committed (tooth, flank) to rebuild "
+                       f"{combos}: choose one with --tooth and --flank")
+    return builts[0]
 
+
+def rebuild_all(store: RunStore, run: str, design_path: str | Path | None = None,
+                tooth: int | None = None, flank: str | None = None,
+                design: Design | None = None) -> list[Rebuilt]:
+    """Reconstruct every committed (tooth, flank) of a stored run (those ``tooth`` and
+    ``flank`` select, None for all), each exactly as the live consumer did."""
     run_id = store.resolve(run)
     info = store.run(run_id)
     combos = sorted({(li["tooth"], li["flank"]) for li in info["lines"]
                      if li["committed"] is not None
                      and tooth in (None, li["tooth"]) and flank in (None, li["flank"])})
-    if len(combos) != 1:
-        raise BadInput(f"run {run_id}: {'no' if not combos else 'several'} committed "
-                       f"(tooth, flank) to rebuild {combos or ''}: choose one with --tooth "
-                       "and --flank")
-    (tooth, flank), = combos
+    if not combos:
+        raise BadInput(f"run {run_id}: no committed (tooth, flank) to rebuild"
+                       + (" with this --tooth / --flank" if (tooth, flank) != (None, None)
+                          else ""))
     design = design or run_design(info, design_path)
+    return [_rebuild_one(store, run_id, info, t, f, design) for t, f in combos]
+
+
+def _rebuild_one(store: RunStore, run_id: str, info: dict[str, Any], tooth: int, flank: str,
+                 design: Design | None) -> Rebuilt:
+    from toothscan.live import reconstruct_documents
+
     nominal: NominalFlank | None = None
     if design is not None:
         member = (info["plan"] or {}).get("member", "gear")
@@ -86,7 +104,7 @@ def rebuild(store: RunStore, run: str, design_path: str | Path | None = None,
     validation = validation_lines(info) & keep
     result = reconstruct_documents(_one_session(store.replay(run_id), keep, stops), nominal,
                                    validation=validation)
-    return Rebuilt(run_id, info, tooth, flank, design, result, validation)
+    return Rebuilt(run_id, info, tooth, flank, design, result, validation, nominal)
 
 
 def _one_session(docs: Iterator[tuple[str, dict[str, Any]]], keep: set[int],

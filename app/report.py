@@ -1,17 +1,26 @@
 """The report: one static ``report.html`` for every reconstruction (``reconstruct``,
-``reprocess``, ``report`` and ``demo`` all write it with :func:`write_report`).
+``reprocess``, ``report`` and ``demo`` all write it with :func:`write_report` or, for a run
+with several teeth or flanks, :func:`write_run_report`).
 
-Design and plan summary with the plan picture, the deviation topography (face x profile, µm)
-with the five form terms, the wear segmentation with its area ratio, the comparison table in
-the form of the source paper's Table 4 (docs/reconstruction.md, Source), the error plots,
-and, for a stored run, its sessions, faults and line timings. It sits beside the
-reconstruction's data files (model.json, mesh.ply, ...) and links them.
+Each measured (tooth, flank) is a :class:`FlankPart`: its reconstruction, its topography grid
+on physical axes, its verdict against a tolerance file (docs/tolerances.md) and its maps. The
+page is the list :data:`SECTIONS` of functions ``Page -> html`` (toothscan.report_sections),
+in the order a metrologist reads: header with the verdict, verdict items, topography (grids
+and maps, flanks side by side), form terms, wear segmentation, validation errors, design and
+plan, the run's sessions, faults and timings, the files, and the comparison with the source
+paper as an appendix. A section that has nothing to show returns "". Other blocks slot in by
+inserting ``(name, function)`` into :data:`SECTIONS`.
+
+Data files sit beside the page (one flank) or in one folder per flank (``tooth0-convex/``);
+``summary.json`` carries the topography, the verdict and the colour scale as the page shows
+them.
 """
 
 from __future__ import annotations
 
 import datetime
-import html
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -19,213 +28,250 @@ from toothscan.geometry.plan import ScanPlan
 
 if TYPE_CHECKING:
     from toothscan.rebuild import Rebuilt
+    from toothscan.reconstruct.deviations import Flank
     from toothscan.reconstruct.pipeline import Result
+    from toothscan.reconstruct.topography import FlankAxes, GridSpec, Topography
+    from toothscan.tolerances import Tolerance, Verdict
 
-# The source paper's Table 4 after 5000 km (area-weighted interpolation, its method).
-PAPERS_5000KM = {
-    "points": ("135", "231"),
-    "meshes": ("112", "314"),
-    "time_s": ("3", "8"),
-    "area_ratio": ("0 %", "40.1 %"),
-    "mean_de_um": ("4.64", "2.42"),
-    "max_de_um": ("9.40", "3.57"),
-}
-
-ROWS = [
-    ("points", "Number of points"),
-    ("meshes", "Number of meshes"),
-    ("time_s", "Calculation time / s"),
-    ("area_ratio", "Area ratio of local segmented regions"),
-    ("mean_de_um", "Average absolute error Δe / µm"),
-    ("max_de_um", "Maximum absolute error Δe / µm"),
-    ("mean_normal_um", "Average normal error / µm"),
-    ("max_normal_um", "Maximum normal error / µm"),
-    ("mean_true_um", "Average error vs true flank / µm"),
-    ("max_true_um", "Maximum error vs true flank / µm"),
-    ("validation_points", "Validation points used"),
-    ("validation_outside", "Validation points outside the measured area"),
-]
+DEFAULT_SCALE_UM = 10.0
+"""Colour scale ± µm without a tolerance or a --scale: fixed, so reports compare by eye."""
+BAND_SCALE = 1.5
+"""With a tolerance, the colour scale is this many times the grid-point band."""
 
 
-def _cell(key: str, value: Any) -> str:
-    if value is None:
-        return "—"
-    if key == "area_ratio":
-        return f"{100 * value:.1f} %"
-    if key == "time_s":
-        return f"{value:.3f}"
-    if isinstance(value, float):
-        return f"{value:.2f}"
-    return str(value)
+@dataclass(frozen=True)
+class ReportSettings:
+    """What the user chose: a tolerance, the grid (else the tolerance's, else 9 x 5) and the
+    colour scale ± µm (else 1.5 x the tolerance's grid-point band, else 10 µm)."""
+
+    tolerance: Tolerance | None = None
+    grid: GridSpec | None = None
+    scale_um: float | None = None
+
+    def grid_spec(self) -> GridSpec:
+        from toothscan.reconstruct.topography import GridSpec
+
+        if self.grid is not None:
+            return self.grid
+        return self.tolerance.grid if self.tolerance is not None else GridSpec()
+
+    def band(self, side: str | None) -> tuple[float, ...]:
+        """The grid-point band of ``side`` (µm), () without one."""
+        if self.tolerance is None:
+            return ()
+        point = self.tolerance.for_flank(side).point
+        if point is None:
+            return ()
+        return tuple(v for v in (point.lower, point.upper) if v is not None)
+
+    def scale(self) -> float:
+        if self.scale_um is not None:
+            return self.scale_um
+        bands = [abs(b) for side in ("concave", "convex") for b in self.band(side)]
+        return BAND_SCALE * max(bands) if bands else DEFAULT_SCALE_UM
 
 
-def comparison_rows(summary: dict[str, Any]) -> list[list[str]]:
-    """Rows of the Table-4 comparison: label, baseline, toothscan, the source paper (baseline /
-    its method)."""
-    rows = []
-    for key, label in ROWS:
-        base, ours = summary["baseline"].get(key), summary["toothscan"].get(key)
-        if base is None and ours is None:
-            continue
-        papers = PAPERS_5000KM.get(key)
-        rows.append([label, _cell(key, base), _cell(key, ours),
-                     f"{papers[0]} / {papers[1]}" if papers else "—"])
-    return rows
+@dataclass
+class FlankPart:
+    """One reconstructed (tooth, flank) of a report and what the report made of it."""
+
+    result: Result
+    nominal: Flank | None
+    tooth: int | None = None
+    side: str | None = None
+    built: Rebuilt | None = None
+    folder: str = ""
+    axes: FlankAxes | None = None
+    topo: Topography | None = None
+    verdict: Verdict | None = None
+    files: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        if self.side is None:
+            return "flank"
+        return f"tooth {self.tooth}, {self.side}" if self.tooth is not None else self.side
+
+    def href(self, key: str) -> str:
+        """Path of one of its files relative to the report page."""
+        return f"{self.folder}/{self.files[key].name}" if self.folder else self.files[key].name
+
+
+class ReportFiles(dict):
+    """Name -> path of everything written, and the overall verdict (``status`` None without
+    a tolerance, else 'pass' or 'fail'; ``failing`` names the failing items)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.status: str | None = None
+        self.failing: list[str] = []
+
+
+@dataclass
+class Page:
+    """What the sections read."""
+
+    parts: list[FlankPart]
+    source: str
+    plan: ScanPlan | None
+    files: dict[str, Path]
+    settings: ReportSettings
+    written: float
+
+    @property
+    def built(self) -> Rebuilt | None:
+        return self.parts[0].built
+
+    @property
+    def status(self) -> str | None:
+        verdicts = [p.verdict for p in self.parts if p.verdict is not None]
+        if not verdicts:
+            return None
+        return "fail" if any(v.status == "fail" for v in verdicts) else "pass"
+
+
+Section = Callable[[Page], str]
+
+
+def _sections() -> list[tuple[str, Section]]:
+    from toothscan import report_sections as s
+
+    return [("header", s.header), ("verdict", s.verdict), ("topography", s.topography),
+            ("form_terms", s.form_terms), ("segmentation", s.segmentation),
+            ("validation", s.validation), ("design_and_plan", s.design_and_plan),
+            ("run", s.run), ("files", s.file_list), ("appendix", s.appendix)]
+
+
+SECTIONS: list[tuple[str, Section]] = []
+"""The page, in order; filled on first use (the sections module imports numpy)."""
 
 
 def write_report(result: Result, out_dir: str | Path, *, built: Rebuilt | None = None,
-                 source: str = "", step: bool = False) -> dict[str, Path]:
-    """The reconstruction's data files, its pictures and the one report page (report.html) in
+                 source: str = "", step: bool = False, nominal: Flank | None = None,
+                 side: str | None = None,
+                 settings: ReportSettings | None = None) -> ReportFiles:
+    """The reconstruction's data files, its maps and the one report page (report.html) in
     ``out_dir``; ``built`` is the stored run it came from (None for a points CSV, named by
-    ``source``). Every command that reconstructs writes this same page."""
-    from toothscan.maps import result_maps
+    ``source``; ``nominal`` its nominal flank if a design was given, ``side`` its flank)."""
+    if built is not None:
+        return write_run_report([built], out_dir, step=step, settings=settings)
+    part = FlankPart(result, nominal, side=side)
+    return _write([part], Path(out_dir), source, step, settings or ReportSettings())
+
+
+def run_parts(builts: Sequence[Rebuilt]) -> list[FlankPart]:
+    """The flank parts of a stored run's rebuilt (tooth, flank)s; each in its own folder when
+    there are several."""
+    several = len(builts) > 1
+    return [FlankPart(b.result, b.nominal, b.tooth, b.flank, b,
+                      f"tooth{b.tooth}-{b.flank}" if several else "") for b in builts]
+
+
+def write_run_report(builts: Sequence[Rebuilt], out_dir: str | Path, *, step: bool = False,
+                     settings: ReportSettings | None = None) -> ReportFiles:
+    """The report of one stored run with every rebuilt (tooth, flank) in ``builts``: side
+    by side on one page, the data files of each in its own folder when there are several."""
+    return _write(run_parts(builts), Path(out_dir), "", step, settings or ReportSettings())
+
+
+def assess_part(part: FlankPart, settings: ReportSettings) -> None:
+    """Axes, topography grid and verdict of ``part``, added to its summary (so summary.json
+    holds what the page shows)."""
+    import numpy as np
+
+    from toothscan.reconstruct.topography import reference_axes, topography
+    from toothscan.tolerances import judge
+
+    result = part.result
+    part.axes = reference_axes(result, part.nominal)
+    part.topo = topography(result, part.nominal, settings.grid_spec(), part.axes)
+    s = result.summary
+    s["flank"] = {"tooth": part.tooth, "side": part.side}
+    s["axes_mm"] = {"face_width": round(part.axes.face_width, 4),
+                    "profile_length": round(part.axes.profile_length, 4)}
+    s["topography"] = part.topo.to_dict()
+    s["residual_rms_um"] = float(np.sqrt(np.mean((result.deviation.d - result.form) ** 2))) * 1e3
+    s["colour_scale_um"] = settings.scale()
+    if settings.tolerance is not None:
+        part.verdict = judge(settings.tolerance, part.side, result, part.topo)
+        s["verdict"] = part.verdict.to_dict()
+
+
+def _write(parts: list[FlankPart], out: Path, source: str, step: bool,
+           settings: ReportSettings) -> ReportFiles:
+    from toothscan.maps import flank_maps, surface_field
     from toothscan.reconstruct.outputs import write_json, write_outputs
 
-    out = Path(out_dir)
-    files = write_outputs(result, out, step=step)
-    files.update(result_maps(result, out))
-    plan = None
-    if built is not None:
-        info = built.info
-        if info.get("plan"):
-            plan = ScanPlan.from_dict(info["plan"], "stored plan")
-        if plan is not None and built.design is not None:
-            from toothscan.plots import plot_plan
-
-            files["plan_png"] = out / "plan.png"
-            plot_plan(plan, built.design, files["plan_png"])
-        files["run"] = out / "run.json"
-        write_json(files["run"], {k: v for k, v in info.items() if k != "plan"})
+    out.mkdir(parents=True, exist_ok=True)
+    files = ReportFiles()
+    for part in parts:
+        folder = out / part.folder
+        assess_part(part, settings)
+        field_ = surface_field(part.result, part.nominal, part.axes)
+        part.files = dict(write_outputs(part.result, folder, step=step))
+        part.files.update(flank_maps(part.result, field_, part.topo, folder, part.label,
+                                     settings.scale(), settings.band(part.side)))
+        files.update({(f"{part.folder}/{k}" if part.folder else k): p
+                      for k, p in part.files.items()})
+    built = parts[0].built
+    plan = _plan_files(built, out, files)
+    page = Page(parts, source, plan, files, settings,
+                datetime.datetime.now(datetime.UTC).timestamp())
+    if len(parts) > 1:
+        files["summary"] = out / "summary.json"
+        write_json(files["summary"], {
+            "run_id": built.run_id if built is not None else None,
+            "flanks": [{"tooth": p.tooth, "flank": p.side, "folder": p.folder,
+                        "verdict": p.verdict.status if p.verdict else None} for p in parts],
+            "verdict": page.status, "colour_scale_um": settings.scale()})
     files["report"] = out / "report.html"
-    files["report"].write_text(_html(result, built, source, plan, files))
+    files["report"].write_text(render(page))
+    files.status = page.status
+    files.failing = [f"{p.label}: {i.name}" for p in parts if p.verdict
+                     for i in p.verdict.failing]
     return files
 
 
-def _truth_note(summary: dict[str, Any]) -> str:
-    if "segmentation_iou_vs_truth" not in summary:
-        return ""
-    return (f" Against the simulator's ground truth (true worn area "
-            f"{100 * summary['true_wear_area_ratio']:.1f} %): intersection over union "
-            f"{summary['segmentation_iou_vs_truth']:.2f}.")
-
-
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>"
-                   for row in rows)
-    return f"<table><tr>{head}</tr>{body}</table>"
-
-
-def _when(t: float | None) -> str:
-    if t is None:
-        return "—"
-    return datetime.datetime.fromtimestamp(t, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
-
-
-def _html(result: Result, built: Rebuilt | None, source: str, plan: ScanPlan | None,
-          files: dict[str, Path]) -> str:
-    summary = result.summary
-    images = {k: files[k].name for k in ("plan_png", "deviation_map", "segmentation_map",
-                                         "errors_map") if k in files}
-
-    def img(key: str) -> str:
-        return f'<p><img src="{images[key]}" alt="{key}"></p>' if key in images else ""
-
-    links = "".join(f'<li><a href="{html.escape(p.name)}">{html.escape(p.name)}</a></li>'
-                    for k, p in files.items() if k != "report")
-    title = f"run {built.run_id}" if built is not None else Path(source).name or "scan"
-    form = [[k.replace("_", " "), f"{v:.3f}"] for k, v in summary["form_terms_um"].items()]
-    return f"""<!doctype html>
-<html><head><meta charset="utf-8"><title>toothscan report {html.escape(title)}</title>
-<style>
-body {{ font-family: sans-serif; margin: 2em; max-width: 1200px; }}
-table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
-td, th {{ padding: 3px 10px; border: 1px solid #bbb; text-align: left; }}
-th {{ background: #eee; }} img {{ max-width: 100%; }}
-</style></head><body>
-<h1>Digital real tooth surface — {html.escape(title)}</h1>
-{_header(result, built, source)}
-{_design_and_plan(built, plan)}
-{img("plan_png")}
-<h2>Comparison (the source paper's Table 4)</h2>
-<p>Baseline: area-weighted interpolation on the measured mesh. Errors at the validation
-lines. Δe = | |p| − |p′| | is the source paper's measure and depends on the origin; the normal
-error is the distance from each validation point to the model. Last column: the source
-paper's figures after 5000 km (area-weighted / theirs).</p>
-{_table(["", "baseline", "toothscan", "source paper 5000 km"], comparison_rows(summary))}
-<h2>Deviation topography against {html.escape(result.deviation.reference)}</h2>
-<p>Signed normal deviation, µm (material beyond the reference &gt; 0), over face × profile;
-split into the five form terms and the residual (wear, pits, noise).</p>
-{img("deviation_map")}
-{_table(["form term", "µm"], form)}
-<h2>Wear segmentation</h2>
-<p>Method {html.escape(result.segmentation.method)}: wear area ratio
-<b>{100 * result.segmentation.area_ratio:.1f} %</b> of the measured flank.{_truth_note(summary)}
-</p>
-{img("segmentation_map")}
-<h2>Errors at the validation lines</h2>
-{img("errors_map") or "<p>No validation lines in this scan.</p>"}
-{_run_sections(built.info) if built is not None else ""}
-<h2>Files</h2><ul>{links}</ul>
-<p><small>Written by toothscan {_when(datetime.datetime.now(datetime.UTC).timestamp())}.
-</small></p>
-</body></html>
-"""
-
-
-def _header(result: Result, built: Rebuilt | None, source: str) -> str:
-    """Who, what and how much: part, operator, tooth and flank, status, lines and points."""
-    points = (f"{result.scan.n_lines} lines used to build the model, "
-              f"{len(result.scan.centres)} points, probe radius {result.probe_radius:g} mm")
+def _plan_files(built: Rebuilt | None, out: Path, files: dict[str, Path]) -> ScanPlan | None:
+    """run.json and the plan picture of a stored run; returns its plan."""
     if built is None:
-        return f"<p>Points from {html.escape(source or 'arrays')}: {points}.</p>"
+        return None
+    from toothscan.reconstruct.outputs import write_json
+
     info = built.info
-    part = info.get("part") or {}
-    committed = sum(a["status"] == "committed" for a in info["attempts"])
-    return (f"<p>Part {html.escape(str(part.get('serial', '—')))}, operator "
-            f"{html.escape(info.get('operator') or '—')}, tooth {built.tooth}, "
-            f"{html.escape(built.flank)} flank; status <b>{html.escape(info['status'])}</b>. "
-            f"{committed} lines committed, {len(built.validation)} validation lines; "
-            f"{points}.</p>")
+    plan = ScanPlan.from_dict(info["plan"], "stored plan") if info.get("plan") else None
+    if plan is not None and built.design is not None:
+        from toothscan.plots import plot_plan
+
+        files["plan_png"] = out / "plan.png"
+        plot_plan(plan, built.design, files["plan_png"])
+    files["run"] = out / "run.json"
+    write_json(files["run"], {k: v for k, v in info.items() if k != "plan"})
+    return plan
 
 
-def _design_and_plan(built: Rebuilt | None, plan: ScanPlan | None) -> str:
-    if built is None:
-        return ""
-    design = built.design
-    rows = [["design", design.name if design else "(not available)"],
-            ["design hash", built.info["design_hash"][:16] or "—"]]
-    if design is not None:
-        b = design.gear.blank
-        rows += [["gear × pinion teeth", f"{b.teeth} × {design.pinion.blank.teeth}"],
-                 ["offset", f"{design.offset:g} mm"], ["gear method", b.method]]
-    if plan is not None:
-        measure = [ln for ln in plan.lines if ln.role == "measure"]
-        rows += [["kind", plan.kind], ["member, flank", f"{plan.member}, {plan.flank}"],
-                 ["measure lines", f"{len(measure)} × {len(measure[0]) if measure else 0}"],
-                 ["validation lines", str(len(plan.lines) - len(measure))],
-                 ["probe radius", f"{plan.probe_radius:g} mm"], ["teeth", str(plan.teeth)]]
-    return f"<h2>Design and plan</h2>\n{_table(['', ''], rows)}"
+def render(page: Page) -> str:
+    """The whole page."""
+    from toothscan.report_sections import STYLE, title
+
+    if not SECTIONS:
+        SECTIONS.extend(_sections())
+    body = "\n".join(html for _, section in SECTIONS if (html := section(page)))
+    return (f'<!doctype html>\n<html lang="en"><head><meta charset="utf-8">'
+            f'<meta name="viewport" content="width=device-width, initial-scale=1">'
+            f"<title>{title(page)}</title>\n<style>{STYLE}</style></head><body>\n{body}\n"
+            "</body></html>\n")
 
 
-def _run_sections(info: dict[str, Any]) -> str:
-    """Sessions, faults and line timings of a stored run (from its attempts table)."""
-    sessions = [[s["session"], _when(s["started"]), _when(s["stopped"]), s["exit_status"] or
-                 "running", s["reason"] or "", s["instrument"].get("model", ""),
-                 s["instrument"].get("firmware", "")] for s in info["sessions"]]
-    attempts = info["attempts"]
-    total = sum(a["ended"] - a["started"] for a in attempts if a["ended"] is not None)
-    timing_rows = [[a["line_id"], a["attempt"], a["status"], a["samples"],
-                    "—" if a["ended"] is None else f"{a['ended'] - a['started']:.2f}"]
-                   for a in attempts]
-    faults = [[f["line_id"] if f["line_id"] is not None else "—", f["kind"], f["command"],
-               f["detail"], f["action"]] for f in info["faults"]]
-    fault_table = (_table(["line", "kind", "command", "detail", "action"], faults) if faults
-                   else "<p>None.</p>")
-    return f"""<h2>Run</h2>
-{_table(["session", "started", "stopped", "exit status", "reason", "instrument", "firmware"],
-        sessions)}
-<h3>Faults ({len(faults)})</h3>
-{fault_table}
-<h3>Line timings (total {total:.1f} s)</h3>
-{_table(["line", "attempt", "status", "samples", "duration / s"], timing_rows)}"""
+def wear_text(summary: dict[str, Any]) -> str:
+    """The wear area for a console line: '12.3 %' or 'not determined'."""
+    ratio = summary.get("area_ratio")
+    return "not determined" if ratio is None else f"{100 * ratio:.1f} %"
+
+
+def comparison_rows(summary: dict[str, Any]) -> list[list[str]]:
+    """Rows of the comparison in the form of the source paper's Table 4 (see
+    toothscan.report_sections.comparison_rows)."""
+    from toothscan.report_sections import comparison_rows as rows
+
+    return rows(summary)

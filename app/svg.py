@@ -1,4 +1,5 @@
-"""Small SVG charts for the report: triangle maps with a colour bar, and line charts.
+"""Small SVG charts for the report: raster maps (an embedded PNG) with contours, marks and a
+colour bar, triangle maps, and line charts.
 
 Plain functions over arrays that return SVG text, with no plotting library behind them (the
 report is written in a fraction of the time matplotlib takes to import). Coordinates are
@@ -32,12 +33,19 @@ def nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
     return np.arange(first, hi + step * 1e-9, step)
 
 
-def diverging(values: np.ndarray, vmin: float, vmax: float) -> list[str]:
-    """``#rrggbb`` of each value on the diverging map over [vmin, vmax] (clipped)."""
-    t = np.clip((np.asarray(values, float) - vmin) / max(vmax - vmin, 1e-300), 0.0, 1.0)
+def diverging_rgb(values: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
+    """RGB (..., 3) in 0..255 of each value on the diverging map over [vmin, vmax]
+    (clipped; NaN maps to the middle)."""
+    v = np.nan_to_num(np.asarray(values, float), nan=0.5 * (vmin + vmax))
+    t = np.clip((v - vmin) / max(vmax - vmin, 1e-300), 0.0, 1.0)
     x = t * (len(DIVERGING) - 1)
     k = np.minimum(x.astype(int), len(DIVERGING) - 2)
-    rgb = DIVERGING[k] + (x - k)[:, None] * (DIVERGING[k + 1] - DIVERGING[k])
+    return DIVERGING[k] + (x - k)[..., None] * (DIVERGING[k + 1] - DIVERGING[k])
+
+
+def diverging(values: np.ndarray, vmin: float, vmax: float) -> list[str]:
+    """``#rrggbb`` of each value on the diverging map over [vmin, vmax] (clipped)."""
+    rgb = diverging_rgb(np.ravel(values), vmin, vmax)
     return [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in np.rint(rgb).astype(int)]
 
 
@@ -105,8 +113,32 @@ def triangle_map(xy: np.ndarray, faces: np.ndarray, colours: list[str], frame: F
     return polys + frame.axes(*labels)
 
 
-def colour_bar(vmin: float, vmax: float, label: str, x0: float, frame: Frame) -> str:
-    """A vertical bar of the diverging map from vmin (bottom) to vmax (top) at x0 px."""
+def raster(field: np.ndarray, vmin: float, vmax: float, frame: Frame) -> str:
+    """``field`` (rows bottom to top, NaN transparent) on the diverging map, as an embedded
+    PNG filling the frame's data range."""
+    from toothscan.raster import png_data_uri
+
+    rgba = np.empty((*field.shape, 4), np.uint8)
+    rgba[..., :3] = np.rint(diverging_rgb(field, vmin, vmax)).astype(np.uint8)
+    rgba[..., 3] = np.where(np.isfinite(field), 255, 0)
+    return (f'<image x="{frame.x0}" y="{frame.y0}" width="{frame.w}" height="{frame.h}" '
+            f'preserveAspectRatio="none" href="{png_data_uri(rgba[::-1])}"/>')
+
+
+def segments_path(segments: np.ndarray, frame: Frame, style: str) -> str:
+    """Line segments (S, 2, 2) in data units as one SVG path with ``style`` attributes."""
+    if not len(segments):
+        return ""
+    sx, sy = frame.px(segments[..., 0], segments[..., 1])
+    d = "".join(f"M{a:.1f} {b:.1f}L{c:.1f} {e:.1f}"
+                for a, b, c, e in zip(sx[:, 0], sy[:, 0], sx[:, 1], sy[:, 1], strict=True))
+    return f'<path d="{d}" fill="none" {style}/>'
+
+
+def colour_bar(vmin: float, vmax: float, label: str, x0: float, frame: Frame,
+               marks: tuple[float, ...] = ()) -> str:
+    """A vertical bar of the diverging map from vmin (bottom) to vmax (top) at x0 px, with a
+    black line across it at each of ``marks`` (a tolerance band)."""
     steps = 64
     edges = np.linspace(vmin, vmax, steps + 1)
     colours = diverging(0.5 * (edges[1:] + edges[:-1]), vmin, vmax)
@@ -116,6 +148,10 @@ def colour_bar(vmin: float, vmax: float, label: str, x0: float, frame: Frame) ->
     for v in nice_ticks(vmin, vmax):
         y = frame.y0 + frame.h - (v - vmin) / (vmax - vmin) * frame.h
         parts.append(f'<text x="{x0 + 18}" y="{y + 4:.1f}" {FONT}>{v:g}</text>')
+    for v in marks:
+        y = frame.y0 + frame.h - (v - vmin) / (vmax - vmin) * frame.h
+        parts.append(f'<line x1="{x0 - 3}" y1="{y:.1f}" x2="{x0 + 17}" y2="{y:.1f}" '
+                     'stroke="black" stroke-width="2"/>')
     cy = frame.y0 + frame.h / 2
     parts.append(f'<text x="{x0 + 58}" y="{cy}" text-anchor="middle" {FONT} '
                  f'transform="rotate(-90 {x0 + 58} {cy})">{html.escape(label)}</text>')

@@ -168,7 +168,7 @@ class LiveModel:
             uv = parameters(build, self.mesh.points)
             dev = against_best_fit(self.mesh.points, uv, self.mesh.normals)
         sigma = max(noise_sigma(dev.d, build.offsets), 1e-5)
-        self.segmentation = segment_surface(self.mesh, dev, self.opts, sigma)
+        self.segmentation = segment_surface(self.mesh, dev, self.opts, sigma, scan=build)
         if self.on_update:
             self.on_update(self)
 

@@ -7,8 +7,9 @@ normal where it is known.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
 
 BAND = 5  # half-width of the dynamic-programming band around the index diagonal
@@ -252,22 +253,33 @@ def _smallest_eigenvector(m: np.ndarray) -> np.ndarray:
     return vec / size[:, None]
 
 
-def to_trimesh(vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:
-    """A trimesh that keeps every vertex and its order (``process=False``)."""
-    return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """The mesh as binary little-endian PLY: vertices as doubles (mm, every digit kept),
+    faces as lists of three int32 indices; trimesh, MeshLab and others read it."""
+    v = np.ascontiguousarray(vertices, dtype="<f8")
+    f = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", 3)])
+    f["n"], f["i"] = 3, faces
+    header = ("ply\nformat binary_little_endian 1.0\ncomment toothscan mesh, mm\n"
+              f"element vertex {len(v)}\nproperty double x\nproperty double y\n"
+              f"property double z\nelement face {len(f)}\n"
+              "property list uchar int vertex_indices\nend_header\n")
+    with open(path, "wb") as out:
+        out.write(header.encode("ascii"))
+        out.write(v.tobytes())
+        out.write(f.tobytes())
 
 
 def face_neighbours(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """Edge-adjacent faces (F, 3), -1 where an edge is on the boundary."""
-    mesh = trimesh.Trimesh(vertices=np.zeros((n_vertices, 3)), faces=faces, process=False)
-    adj = mesh.face_adjacency
+    """Edge-adjacent faces (F, 3): slot k holds the face across edge k (vertices k, k + 1),
+    -1 where that edge is on the boundary."""
+    e = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]], axis=2).reshape(-1, 2).astype(np.int64)
+    key = e[:, 0] * max(int(n_vertices), 1) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    shared = key[order[1:]] == key[order[:-1]]
+    a, b = order[:-1][shared], order[1:][shared]
     nb = np.full((len(faces), 3), -1, dtype=np.int64)
-    both = np.concatenate([adj, adj[:, ::-1]])
-    order = np.argsort(both[:, 0], kind="stable")
-    f, g = both[order, 0], both[order, 1]
-    start = np.searchsorted(f, f, side="left")
-    slot = np.arange(len(f)) - start
-    nb[f, slot] = g
+    nb[a // 3, a % 3] = b // 3
+    nb[b // 3, b % 3] = a // 3
     return nb
 
 

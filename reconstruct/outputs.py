@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from toothscan.reconstruct.mesh import to_trimesh
+from toothscan.reconstruct.mesh import write_ply
 from toothscan.reconstruct.nurbs import NurbsSurface
 from toothscan.reconstruct.pipeline import UM, Result
 
@@ -47,12 +47,14 @@ def write_outputs(result: Result, out_dir: str | Path, step: bool = False) -> di
     files["model"] = out / "model.json"
     write_json(files["model"], result.model.to_dict())
     files["mesh"] = out / "mesh.ply"
-    to_trimesh(result.comp.points, result.comp.faces).export(files["mesh"])
+    write_ply(files["mesh"], result.comp.points, result.comp.faces)
     seg = result.segmentation
     files["segmentation"] = out / "segmentation.json"
     write_json(files["segmentation"], {
         "method": seg.method,
-        "area_ratio": seg.area_ratio,
+        "area_ratio": seg.area_ratio if seg.determined else None,
+        "determined": seg.determined,
+        "why_not": seg.note,
         "labels": seg.labels,
         "wear": seg.wear.astype(int),
         "thresholds": seg.thresholds,

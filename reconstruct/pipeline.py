@@ -59,6 +59,7 @@ ERROR_KEYS = ("mean_de_um", "max_de_um", "mean_normal_um", "max_normal_um")
 MAX_TILT = 0.01  # rad: largest refinement of a nominal normal by the mesh normal
 NOMINAL_MAX_CTRL = 64  # initial net per direction of the nominal-parameter fit
 PRIOR_RIDGE = 1e-2  # smoothness of the deviation from the nominal prior (relative)
+MIN_SEGMENT_POINTS = 9  # points per line (median) below which a scan is not segmented
 OUTSIDE_FRACTION = 0.01  # validation points further beyond the mesh boundary (x median edge)
 
 
@@ -287,18 +288,32 @@ def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
 
 
 def segment_surface(comp: Compensated, dev: DeviationSurface, opts: Options,
-                    sigma: float, form: FormFit | None = None) -> Segmentation:
+                    sigma: float, form: FormFit | None = None,
+                    scan: Scan | None = None) -> Segmentation:
     """Segmentation of the measured mesh by ``opts.segmentation``. The improved variant grows
     on the deviation from the unworn form (``form``, else :func:`unworn_form` of ``dev``),
-    which leaves the unworn flank flat at zero and the wear as depressions."""
+    which leaves the unworn flank flat at zero and the wear as depressions.
+
+    A ``scan`` with fewer than :data:`MIN_SEGMENT_POINTS` points per line (median) is not
+    segmented: the noise estimate (second differences along the lines) then measures the
+    wear's own curvature, and a wear band deeper than the noise goes unseen. The result
+    labels nothing and says so in its ``note``.
+    """
     method = "improved" if opts.segmentation == "auto" else opts.segmentation
+    if method not in ("improved", "papers"):
+        raise BadInput(f"segmentation method {opts.segmentation!r}: use auto, improved or "
+                       "papers")
+    per_line = int(np.median(scan.counts)) if scan is not None else MIN_SEGMENT_POINTS
+    if per_line < MIN_SEGMENT_POINTS:
+        return Segmentation(np.zeros(len(comp.faces), np.int64),
+                            np.zeros(len(comp.faces), bool), 0.0, method, {},
+                            note=f"not determined: {per_line} points per line are too few to "
+                                 f"tell the noise from the wear (at least {MIN_SEGMENT_POINTS})")
     if method == "papers":
         return segment_papers(comp.points, comp.faces, opts.papers_angle)
-    if method == "improved":
-        form = form or unworn_form(dev.face, dev.profile, dev.d, comp.faces, sigma)
-        return segment_improved(dev.st, dev.d - form.form, comp.faces, sigma,
-                                vertices=comp.points, quadratic=False, k_dist=3.0)
-    raise BadInput(f"segmentation method {opts.segmentation!r}: use auto, improved or papers")
+    form = form or unworn_form(dev.face, dev.profile, dev.d, comp.faces, sigma)
+    return segment_improved(dev.st, dev.d - form.form, comp.faces, sigma,
+                            vertices=comp.points, quadratic=False, k_dist=3.0)
 
 
 def build_surface(
@@ -323,7 +338,7 @@ def build_surface(
     sigma = max(noise_sigma(dev.d, scan.offsets), 1e-5)
     form_fit = unworn_form(dev.face, dev.profile, dev.d, comp.faces, sigma)
     terms, form = form_fit.terms, form_fit.form
-    seg = segment_surface(comp, dev, opts, sigma, form_fit)
+    seg = segment_surface(comp, dev, opts, sigma, form_fit, scan)
     wear_v = seg.wear_vertices(comp.faces, len(comp.points))
 
     if opts.parametrization not in ("auto", "chord", "nominal"):
@@ -343,12 +358,14 @@ def build_surface(
     summary = {
         "points": len(comp.points) + n_dense,
         "meshes": len(comp.faces) + 5 * int(seg.wear.sum()),  # wear triangles split in 6
-        "area_ratio": seg.area_ratio,
+        "area_ratio": seg.area_ratio if seg.determined else None,
         "sigma_um": sigma * UM,
         "tolerance_um": tol * UM,
         "fairing": fair_info,
         "local_interpolation": li_info,
-        "segmentation": {"method": seg.method, "area_ratio": seg.area_ratio,
+        "segmentation": {"method": seg.method,
+                         "area_ratio": seg.area_ratio if seg.determined else None,
+                         "note": seg.note,
                          **{k: float(v) for k, v in seg.thresholds.items()}},
         "form_terms_um": {k: v * UM for k, v in terms.items()},
         "form_fit": {"method": form_fit.method, "points": int(form_fit.unworn.sum()),

@@ -30,13 +30,19 @@ from toothscan.reconstruct.mesh import face_geometry, face_neighbours
 
 @dataclass
 class Segmentation:
-    """Labels per triangle (-1 = wear, else smooth region id), wear mask and area ratio."""
+    """Labels per triangle (-1 = wear, else smooth region id), wear mask and area ratio;
+    ``note`` says why a scan was not segmented (then nothing is labelled wear)."""
 
     labels: np.ndarray
     wear: np.ndarray
     area_ratio: float
     method: str
     thresholds: dict[str, float]
+    note: str = ""
+
+    @property
+    def determined(self) -> bool:
+        return not self.note
 
     def wear_vertices(self, faces: np.ndarray, n_vertices: int) -> np.ndarray:
         """Vertices of wear triangles (bool mask)."""

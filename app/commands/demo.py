@@ -8,7 +8,8 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from toothscan.report import comparison_rows
+from toothscan.commands._verdict import exit_on_verdict, report_options, report_settings
+from toothscan.report import comparison_rows, wear_text
 
 
 def print_comparison(summary: dict, title: str, console: Console) -> None:
@@ -33,15 +34,19 @@ def print_comparison(summary: dict, title: str, console: Console) -> None:
 @click.option("--seed", type=int, default=1, show_default=True)
 @click.option("--accel", type=float, default=20.0, show_default=True,
               help="Simulator time acceleration (1 = real time).")
+@report_options
 def demo(output: Path, lines: int, points: int, validation_lines: int, scenario: str, seed: int,
-         accel: float) -> None:
+         accel: float, tolerance_path: str | None, grid: str | None,
+         scale_um: float | None) -> None:
     """Simulator on a pty and Modbus TCP, contact-line plan, serial scan with live
     reconstruction, SQLite store, offline reprocessing, report."""
     from toothscan.demo import run_demo
 
+    settings = report_settings(tolerance_path, grid, scale_um)
     console = Console(width=max(Console().width, 100))
     res = run_demo(output, lines=lines, points=points, validation=validation_lines,
-                   scenario=scenario, seed=seed, accel=accel, say=console.print)
+                   scenario=scenario, seed=seed, accel=accel, say=console.print,
+                   settings=settings)
     same = "identical" if res.live_offline_max_diff <= 1e-9 else "DIFFERENT"
     console.print(f"offline reprocessing vs live model: {same} "
                   f"(max difference {res.live_offline_max_diff:.1e} mm)")
@@ -51,7 +56,7 @@ def demo(output: Path, lines: int, points: int, validation_lines: int, scenario:
         console.print(f"wear segmentation vs simulator ground truth: IoU "
                       f"{res.summary['segmentation_iou_vs_truth']:.2f} (true worn area "
                       f"{100 * res.summary['true_wear_area_ratio']:.1f} %, found "
-                      f"{100 * res.summary['area_ratio']:.1f} %)")
+                      f"{wear_text(res.summary)})")
     for key in ("report", "model", "mesh", "segmentation", "deviations", "summary", "db",
                 "jsonl", "plan"):
         if key in res.files:
@@ -59,3 +64,4 @@ def demo(output: Path, lines: int, points: int, validation_lines: int, scenario:
     console.print(f"done in {res.timings['total_s']:.1f} s (scan {res.timings['scan_s']:.1f} s)")
     if same != "identical":
         raise SystemExit(1)
+    exit_on_verdict(res.files)

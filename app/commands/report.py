@@ -6,16 +6,28 @@ import click
 
 from toothscan.acquisition.store import RunStore
 from toothscan.commands._stored import stored_run_options
-from toothscan.rebuild import rebuild
-from toothscan.report import write_report
+from toothscan.commands._verdict import (
+    exit_on_verdict,
+    needs_nominal,
+    report_options,
+    report_settings,
+)
+from toothscan.rebuild import rebuild_all
+from toothscan.report import write_run_report
 
 
 @click.command()
 @stored_run_options
+@report_options
 def report(run: str, db: str, output: str, design_path: str | None, tooth: int | None,
-           flank: str | None) -> None:
-    """Rebuild a stored run offline and write its report."""
+           flank: str | None, tolerance_path: str | None, grid: str | None,
+           scale_um: float | None) -> None:
+    """Rebuild a stored run offline and write its report (every measured tooth and flank,
+    unless --tooth / --flank choose)."""
+    settings = report_settings(tolerance_path, grid, scale_um)
     with RunStore(db, create=False) as store:
-        built = rebuild(store, run, design_path, tooth, flank)
-    files = write_report(built.result, output, built=built)
-    click.echo(f"{built.run_id}: {files['report']}")
+        builts = rebuild_all(store, run, design_path, tooth, flank)
+    needs_nominal(settings, builts[0].nominal is not None, f"run {builts[0].run_id}")
+    files = write_run_report(builts, output, settings=settings)
+    click.echo(f"{builts[0].run_id}: {files['report']}")
+    exit_on_verdict(files)

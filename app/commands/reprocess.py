@@ -8,20 +8,33 @@ import click
 
 from toothscan.acquisition.store import RunStore
 from toothscan.commands._stored import stored_run_options
-from toothscan.rebuild import rebuild
+from toothscan.commands._verdict import (
+    exit_on_verdict,
+    needs_nominal,
+    report_options,
+    report_settings,
+)
+from toothscan.rebuild import rebuild_all
 
 
 @click.command()
 @stored_run_options
+@report_options
 def reprocess(run: str, db: str, output: str, design_path: str | None, tooth: int | None,
-              flank: str | None) -> None:
+              flank: str | None, tolerance_path: str | None, grid: str | None,
+              scale_um: float | None) -> None:
     """Rebuild the model of a stored run from its documents (the live path, offline)."""
-    from toothscan.report import write_report
+    from toothscan.report import wear_text, write_run_report
 
+    settings = report_settings(tolerance_path, grid, scale_um)
     with RunStore(db, create=False) as store:
-        built = rebuild(store, run, design_path, tooth, flank)
-    result = built.result
-    files = write_report(result, output, built=built)
-    click.echo(f"{built.run_id}: tooth {built.tooth} {built.flank}, {result.scan.n_lines} lines, "
-               f"{len(result.scan.centres)} points -> {Path(output)}/ ({len(files)} files, "
-               f"wear area {100 * result.summary['area_ratio']:.1f} %)")
+        builts = rebuild_all(store, run, design_path, tooth, flank)
+    needs_nominal(settings, builts[0].nominal is not None, f"run {builts[0].run_id}")
+    files = write_run_report(builts, output, settings=settings)
+    for built in builts:
+        result = built.result
+        click.echo(f"{built.run_id}: tooth {built.tooth} {built.flank}, {result.scan.n_lines} "
+                   f"lines, {len(result.scan.centres)} points, wear area "
+                   f"{wear_text(result.summary)}")
+    click.echo(f"-> {Path(output)}/ ({len(files)} files)")
+    exit_on_verdict(files)

@@ -1,31 +1,49 @@
-"""``toothscan export`` and ``toothscan import``: runs to and from JSONL and CSV files."""
+"""``toothscan export`` and ``toothscan import``: runs to and from JSONL, CSV and QIF files."""
 
 from __future__ import annotations
 
 import sqlite3
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from toothscan.acquisition.jsonl import JsonlWriter, read_jsonl
 from toothscan.acquisition.store import RunStore
+from toothscan.commands._verdict import needs_nominal, report_settings
 from toothscan.csv_runs import export_csv, import_csv
 from toothscan.geometry.errors import BadInput
+
+if TYPE_CHECKING:
+    from toothscan.report import ReportSettings
 
 
 @click.command()
 @click.argument("run")
 @click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
-@click.option("--format", "fmt", type=click.Choice(["csv", "jsonl"]), required=True)
+@click.option("--format", "fmt", type=click.Choice(["csv", "jsonl", "qif"]), required=True)
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False))
-@click.option("--tooth", type=int, default=None, help="CSV: only the lines of this tooth.")
+@click.option("--tooth", type=int, default=None,
+              help="CSV, QIF: only the lines (QIF: the reconstruction) of this tooth.")
 @click.option("--flank", type=click.Choice(["concave", "convex"]), default=None,
-              help="CSV: only the lines of this flank.")
-def export(run: str, db: str, fmt: str, output: str, tooth: int | None,
-           flank: str | None) -> None:
-    """Export a run: the committed lines as CSV, or every document as JSONL."""
+              help="CSV, QIF: only the lines (QIF: the reconstruction) of this flank.")
+@click.option("--design", "design_path", type=click.Path(dir_okay=False), default=None,
+              help="QIF: the run's design file (default: the shipped example with its hash).")
+@click.option("--tolerance", "tolerance_path", type=click.Path(dir_okay=False), default=None,
+              help="QIF: tolerance file (docs/tolerances.md): limits and PASS / FAIL status.")
+@click.option("--grid", default=None, metavar="FACExPROFILE",
+              help="QIF: topography grid points (default: the tolerance's, else 9x5).")
+def export(run: str, db: str, fmt: str, output: str, tooth: int | None, flank: str | None,
+           design_path: str | None, tolerance_path: str | None, grid: str | None) -> None:
+    """Export a run: the committed lines as CSV, every document as JSONL, or the measured
+    points with the form terms and topography grid as QIF 3.0 (docs/qif.md)."""
     with RunStore(db, create=False) as store:
         run_id = store.resolve(run)
+        if fmt == "qif":
+            n = export_qif(store, run_id, output, design_path, tooth, flank,
+                           report_settings(tolerance_path, grid, None))
+            click.echo(f"{run_id}: QIF 3.0, {n} bytes -> {output}")
+            return
         if fmt == "csv":
             n = export_csv(store, run_id, output, tooth, flank)
             click.echo(f"{run_id}: {n} samples -> {output}")
@@ -38,6 +56,21 @@ def export(run: str, db: str, fmt: str, output: str, tooth: int | None,
         click.echo(f"{run_id}: {n} documents -> {output}")
 
 
+def export_qif(store: RunStore, run_id: str, output: str, design_path: str | None,
+               tooth: int | None, flank: str | None, settings: ReportSettings) -> int:
+    """Rebuild the run's flanks, assess them (grid, verdict) and write the QIF document."""
+    from toothscan.qif import write_qif
+    from toothscan.rebuild import rebuild_all
+    from toothscan.report import assess_part, run_parts
+
+    builts = rebuild_all(store, run_id, design_path, tooth, flank)
+    needs_nominal(settings, builts[0].nominal is not None, f"run {run_id}")
+    parts = run_parts(builts)
+    for part in parts:
+        assess_part(part, settings)
+    return write_qif(store, parts, settings, output)
+
+
 @click.command(name="import")
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
@@ -47,10 +80,18 @@ def export(run: str, db: str, fmt: str, output: str, tooth: int | None,
 @click.option("--operator", default="", help="Operator (CSV only).")
 def import_(file: str, db: str, probe_radius: float | None, part: str | None,
             operator: str) -> None:
-    """Import a run from JSONL (as exported) or CSV (line,index,x,y,z[,nx,ny,nz])."""
+    """Import a run from JSONL (as exported), CSV (line,index,x,y,z[,nx,ny,nz]) or a QIF
+    document toothscan exported (.qif)."""
     path = Path(file)
     with RunStore(db) as store:
-        if path.suffix.lower() == ".csv":
+        if path.suffix.lower() == ".qif":
+            from toothscan.qif_read import import_qif
+
+            try:
+                run_id = import_qif(store, path)
+            except (ValueError, KeyError, sqlite3.IntegrityError) as exc:
+                raise BadInput(f"{path}: {exc}") from None
+        elif path.suffix.lower() == ".csv":
             if probe_radius is None or probe_radius <= 0:
                 raise BadInput(f"{path}: a CSV import needs --probe-radius (mm, > 0)")
             run_id = import_csv(store, path, probe_radius, operator,
