@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from toothscan.raster import box_blur, contour_segments
+from toothscan.report_sections import plain
 from toothscan.reconstruct.deviations import FORM_TERMS, Flank, form_basis
 from toothscan.reconstruct.pipeline import UM, Result
 from toothscan.reconstruct.topography import FlankAxes, Topography, sample_surface
@@ -72,7 +73,7 @@ def surface_field(result: Result, nominal: Flank | None, axes: FlankAxes,
     share = np.bincount(faces.ravel(), np.repeat(result.segmentation.wear, 3).astype(float),
                         minlength=len(dev.d))
     share /= np.maximum(np.bincount(faces.ravel(), minlength=len(dev.d)), 1)
-    wear = box_blur(samples.interpolate(faces, share).reshape(shape))
+    wear = box_blur(samples.interpolate(faces, share).reshape(shape), passes=1)
     return SurfaceField(x, y, deviation, deviation - form, wear)
 
 
@@ -115,7 +116,7 @@ def topography_map(field: SurfaceField, topo: Topography, title: str, scale: flo
     for a, b, v in zip(sx, sy, topo.values_um.ravel(), strict=True):
         body += f'<circle cx="{a:.1f}" cy="{b:.1f}" r="1.8" fill="black"/>'
         if label:
-            text = "—" if not np.isfinite(v) else f"{v:.1f}"
+            text = "—" if not np.isfinite(v) else plain(v, ".1f")
             body += (f'<text x="{a:.1f}" y="{b - 4:.1f}" text-anchor="middle" '
                      f'font-family="sans-serif" font-size="10">{text}</text>')
     body += frame.axes(*AXES, title)

@@ -142,8 +142,8 @@ def _sections() -> list[tuple[str, Section]]:
             ("run", s.run), ("files", s.file_list), ("appendix", s.appendix)]
 
 
-SECTIONS: list[tuple[str, Section]] = []
-"""The page, in order; filled on first use (the sections module imports numpy)."""
+SECTIONS: list[tuple[str, Section]] = _sections()
+"""The page, in order: insert ``(name, function)`` to add a block."""
 
 
 def write_report(result: Result, out_dir: str | Path, *, built: Rebuilt | None = None,
@@ -254,8 +254,6 @@ def render(page: Page) -> str:
     """The whole page."""
     from toothscan.report_sections import STYLE, title
 
-    if not SECTIONS:
-        SECTIONS.extend(_sections())
     body = "\n".join(html for _, section in SECTIONS if (html := section(page)))
     return (f'<!doctype html>\n<html lang="en"><head><meta charset="utf-8">'
             f'<meta name="viewport" content="width=device-width, initial-scale=1">'

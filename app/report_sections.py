@@ -59,13 +59,19 @@ def _table(header: list[str], rows: list[list[str]], cls: str = "") -> str:
 def _num(value: float | None, fmt: str, key: str = "", part: FlankPart | None = None,
          cls: str = "num", style: str = "") -> str:
     """A numeric cell; with ``key`` it names its summary.json value."""
-    text = "—" if value is None or not np.isfinite(value) else format(value, fmt)
+    text = "—" if value is None or not np.isfinite(value) else plain(value, fmt)
     attrs = f' class="{cls}"'
     if key:
         attrs += f' data-summary="{key}" data-flank="{part.folder if part else ""}"'
     if style:
         attrs += f' style="{style}"'
     return f"<td{attrs}>{text}</td>"
+
+
+def plain(value: float, fmt: str) -> str:
+    """``value`` formatted, without the sign of a value that rounds to zero ('-0.0')."""
+    text = format(value, fmt)
+    return text.replace("-", "", 1) if float(text) == 0 and text.startswith("-") else text
 
 
 def _when(t: float | None) -> str:

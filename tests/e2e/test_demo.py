@@ -33,7 +33,7 @@ def test_offline_reprocessing_gives_the_live_model(demo) -> None:
 def test_report_files_and_figures(demo) -> None:
     res, out = demo
     for name in ("report.html", "model.json", "mesh.ply", "segmentation.json", "deviations.csv",
-                 "summary.json", "plan.png", "deviation.svg", "segmentation.svg", "errors.svg",
+                 "summary.json", "plan.png", "topography.svg", "segmentation.svg", "errors.svg",
                  "run.json", "runs.db", "run.jsonl", "plan.json"):
         assert (out / name).stat().st_size > 0, name
     for png in out.glob("*.png"):
@@ -41,11 +41,12 @@ def test_report_files_and_figures(demo) -> None:
     for svg in out.glob("*.svg"):  # well-formed XML with an SVG root
         assert ElementTree.parse(svg).getroot().tag == "{http://www.w3.org/2000/svg}svg"
     page = (out / "report.html").read_text()
-    for section in ("Design and plan", "Comparison", "Deviation topography", "form term",
-                    "Wear segmentation", "Errors at the validation lines", "Faults",
-                    "Line timings"):
-        assert section in page, section
-    for img in ("plan.png", "deviation.svg", "segmentation.svg", "errors.svg"):
+    sections = ["Topography", "Form terms", "Wear segmentation", "Errors at the validation lines",
+                "Design and plan", "Faults", "Line timings",
+                "Appendix A. Comparison with the source paper"]
+    at = [page.index(f">{section}") for section in sections]
+    assert at == sorted(at)  # in this order, the source paper's table last
+    for img in ("plan.png", "topography.svg", "segmentation.svg", "errors.svg"):
         assert f'src="{img}"' in page
     summary = json.loads((out / "summary.json").read_text())
     assert summary["toothscan"]["points"] >= 7 * 13

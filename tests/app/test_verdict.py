@@ -1,0 +1,123 @@
+"""The verdict on simulated parts: the shipped tolerance for new gears passes a new gear and
+fails a severely worn one (exit code 3, the failing items named), through every command that
+writes a report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from toothscan.cli import run
+
+
+def _report(sim_runs, run_id, out, *extra):
+    return run(["report", run_id, "--db", str(sim_runs.db), "-o", str(out), *extra])
+
+
+def test_a_new_gear_passes_with_both_flanks_side_by_side(sim_runs, tmp_path, capsys):
+    code = _report(sim_runs, sim_runs.new_both, tmp_path, "--tolerance", sim_runs.tolerance)
+    assert code == 0
+    assert "verdict: pass" in capsys.readouterr().out
+    top = json.loads((tmp_path / "summary.json").read_text())
+    assert top["verdict"] == "pass"
+    assert [(f["tooth"], f["flank"]) for f in top["flanks"]] == [(0, "concave"), (0, "convex")]
+    for flank in top["flanks"]:
+        s = json.loads((tmp_path / flank["folder"] / "summary.json").read_text())
+        assert s["verdict"]["status"] == "pass" and s["flank"]["side"] == flank["flank"]
+        assert all(i["status"] in ("pass", "not measured") for i in s["verdict"]["items"])
+    page = (tmp_path / "report.html").read_text()
+    # the two grids in one row, concave first
+    concave = page.index("<h4>tooth 0, concave</h4>")
+    convex = page.index("<h4>tooth 0, convex</h4>")
+    assert concave < convex and page.count('class="flanks"') >= 2
+    assert 'src="tooth0-concave/topography.svg"' in page
+
+
+def test_a_severely_worn_gear_fails_and_names_the_items(sim_runs, tmp_path, capsys):
+    code = _report(sim_runs, sim_runs.severe, tmp_path, "--tolerance", sim_runs.tolerance)
+    out = capsys.readouterr().out
+    assert code == 3
+    s = json.loads((tmp_path / "summary.json").read_text())
+    verdict = s["verdict"]
+    assert verdict["status"] == "fail"
+    failing = set(verdict["failing"])
+    assert {"wear.area_percent", "residual.rms", "area.min"} <= failing
+    assert any(name.startswith("grid.") for name in failing)
+    # the form of the unworn flank is within the new-gear limits: wear is what fails
+    assert not any(name.startswith("form.") for name in failing)
+    assert "verdict: fail" in out and "wear.area_percent" in out and "grid points" in out
+    page = (tmp_path / "report.html").read_text()
+    assert page.index("badge fail") < page.index("<h2>Verdict")
+
+
+def test_reprocess_and_the_process_exit_code(sim_runs, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "toothscan.cli", "reprocess", sim_runs.severe,
+                           "--db", str(sim_runs.db), "-o", str(tmp_path), "--tolerance",
+                           sim_runs.tolerance], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 3, done.stderr
+    assert "verdict: fail" in done.stdout and done.stderr == ""
+    assert json.loads((tmp_path / "summary.json").read_text())["verdict"]["status"] == "fail"
+
+
+def test_reconstruct_a_csv_with_a_tolerance(sim_runs, tmp_path, capsys):
+    csv = tmp_path / "severe.csv"
+    assert run(["export", sim_runs.severe, "--db", str(sim_runs.db), "--format", "csv", "-o",
+                str(csv)]) == 0
+    capsys.readouterr()
+    # without a design there is no nominal to judge against: bad input, one line
+    code = run(["reconstruct", str(csv), "--probe-radius", "1", "-o", str(tmp_path / "a"),
+                "--tolerance", sim_runs.tolerance])
+    err = capsys.readouterr().err
+    assert code == 2 and "give --design" in err and len(err.strip().splitlines()) == 1
+    from toothscan.examples import example
+
+    code = run(["reconstruct", str(csv), "--probe-radius", "1", "--design",
+                str(example("hypoid-6x37.toml")), "-o", str(tmp_path / "b"),
+                "--tolerance", sim_runs.tolerance, "--grid", "15x15"])
+    assert code == 3
+    s = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert s["topography"]["grid"] == [15, 15]
+    assert sum(i["item"].startswith("grid.") for i in s["verdict"]["items"]) == 225
+
+
+def test_a_bad_tolerance_file_is_bad_input(sim_runs, tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[form]\npressure = 1.0\n")
+    assert _report(sim_runs, sim_runs.severe, tmp_path / "r", "--tolerance", str(bad)) == 2
+    err = capsys.readouterr().err
+    assert "form.pressure: unknown key" in err and str(bad) in err
+    assert not (tmp_path / "r").exists()  # checked before anything is rebuilt or written
+    assert _report(sim_runs, sim_runs.severe, tmp_path / "r", "--grid", "9by5") == 2
+    assert "--grid '9by5'" in capsys.readouterr().err
+
+
+def test_a_coarse_grid_says_the_wear_area_is_not_determined(sim_runs, tmp_path, capsys):
+    """A 5 x 9 grid of a severely worn flank: the segmentation cannot tell noise from wear
+    with 5 points per line, and the report says so instead of 'wear area 0.0 %'; the wear
+    band still shows on the topography and fails it."""
+    code = _report(sim_runs, sim_runs.grid59, tmp_path, "--tolerance", sim_runs.tolerance)
+    assert code == 3
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["area_ratio"] is None and s["segmentation"]["note"].startswith("not determined")
+    wear = next(i for i in s["verdict"]["items"] if i["item"] == "wear.area_percent")
+    assert wear["status"] == "not measured"
+    values = np.array([[np.nan if v is None else v for v in row]
+                       for row in s["topography"]["values_um"]])
+    assert np.nanmin(values) < -6.0  # the band, plainly visible
+    page = (tmp_path / "report.html").read_text()
+    assert "not determined: 5 points per line" in page and "wear area 0.0 %" not in page
+
+
+@pytest.mark.slow
+def test_the_demo_with_a_tolerance_exits_3(sim_runs, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "toothscan.cli", "demo", "-o", str(tmp_path),
+                           "--lines", "6", "--points", "11", "--validation-lines", "0",
+                           "--accel", "0", "--tolerance", sim_runs.tolerance],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 3, done.stdout + done.stderr
+    assert "verdict: fail" in done.stdout
+    assert json.loads((tmp_path / "summary.json").read_text())["verdict"]["status"] == "fail"
