@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from toothscan.raster import box_blur, contour_segments
-from toothscan.report_sections import plain
 from toothscan.reconstruct.deviations import FORM_TERMS, Flank, form_basis
 from toothscan.reconstruct.pipeline import UM, Result
 from toothscan.reconstruct.topography import FlankAxes, Topography, sample_surface
+from toothscan.report_sections import plain
 from toothscan.svg import (
     FONT,
     MARGIN,
