@@ -112,6 +112,14 @@ GOALS = [
      {"scenario": "severe", "method": "toothscan"}, "mean normal"),
     ("severe: max normal error at validation lines <= 2 µm", "reconstruct_accuracy",
      {"scenario": "severe", "method": "toothscan"}, "max normal"),
+    ("new: every form term within 0.1 µm of the simulator's (worst error / bound <= 1)",
+     "reconstruct_form_terms", {"scenario": "new"}, "worst error / bound"),
+    ("mild: every form term within 20 % or 0.2 µm", "reconstruct_form_terms",
+     {"scenario": "mild"}, "worst error / bound"),
+    ("severe: every form term within 20 % or 0.2 µm", "reconstruct_form_terms",
+     {"scenario": "severe"}, "worst error / bound"),
+    ("pitted: every form term within 20 % or 0.2 µm", "reconstruct_form_terms",
+     {"scenario": "pitted"}, "worst error / bound"),
 ]
 
 

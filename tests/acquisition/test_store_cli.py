@@ -161,10 +161,21 @@ def test_malformed_csv_names_file_and_line(tmp_path, capsys, text, message):
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
 
 
-def test_reprocess_needs_one_tooth_and_flank(db, tmp_path, capsys):
+def test_reprocess_rebuilds_every_tooth_and_flank(db, tmp_path, capsys):
+    """A run of two teeth is reported on one page, each tooth's files in its folder;
+    --tooth chooses one (and a tooth the run lacks is bad input)."""
     path, run_id, _ = db
-    code, _, err = cli(capsys, "reprocess", run_id, "--db", str(path), "-o", str(tmp_path / "o"))
-    assert code == 2 and "several committed (tooth, flank)" in err
+    code, out, _ = cli(capsys, "reprocess", run_id, "--db", str(path), "-o", str(tmp_path / "o"))
+    assert code == 0 and "tooth 0 convex" in out and "tooth 2 convex" in out
+    for folder in ("tooth0-convex", "tooth2-convex"):
+        assert (tmp_path / "o" / folder / "model.json").stat().st_size > 0
+    assert (tmp_path / "o" / "report.html").stat().st_size > 0
+    code, out, _ = cli(capsys, "reprocess", run_id, "--db", str(path), "-o", str(tmp_path / "t"),
+                       "--tooth", "2")
+    assert code == 0 and "tooth 0" not in out and (tmp_path / "t" / "model.json").exists()
+    code, _, err = cli(capsys, "reprocess", run_id, "--db", str(path), "-o", str(tmp_path / "x"),
+                       "--tooth", "5")
+    assert code == 2 and "no committed (tooth, flank)" in err
 
 
 def test_live_jsonl_of_a_resumed_run_imports_as_the_stored_run(tmp_path, capsys):

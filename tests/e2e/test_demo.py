@@ -13,15 +13,38 @@ from xml.etree import ElementTree
 import numpy as np
 import pytest
 
+from tests.app.qif_schema import validate
 from toothscan.acquisition.store import RunStore
 from toothscan.demo import run_demo
+from toothscan.examples import NEW_GEAR_TOLERANCE, example
+from toothscan.report import ReportSettings
+from toothscan.tolerances import load_tolerance
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("demo")
+    settings = ReportSettings(load_tolerance(str(example(NEW_GEAR_TOLERANCE))))
     return run_demo(out, lines=7, points=13, validation=2, accel=None, progress=False,
-                    say=lambda _: None), out
+                    say=lambda _: None, settings=settings), out
+
+
+def test_the_severe_demo_fails_the_new_gear_tolerance(demo) -> None:
+    res, out = demo
+    assert res.files.status == "fail" and res.summary["verdict"]["status"] == "fail"
+    assert "wear.area_percent" in res.summary["verdict"]["failing"]
+    assert '<span class="badge fail">FAIL</span>' in (out / "report.html").read_text()
+
+
+def test_the_demo_run_exports_valid_qif(demo, tmp_path: Path) -> None:
+    res, out = demo
+    qif = tmp_path / "demo.qif"
+    cmd = [sys.executable, "-m", "toothscan.cli", "export", res.run_id, "--db",
+           str(out / "runs.db"), "--format", "qif", "-o", str(qif), "--tolerance",
+           str(example(NEW_GEAR_TOLERANCE))]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    validate(qif)
 
 
 def test_offline_reprocessing_gives_the_live_model(demo) -> None:
