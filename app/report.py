@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 from toothscan.geometry.plan import ScanPlan
 
 if TYPE_CHECKING:
+    from toothscan.geometry.design import Design
     from toothscan.rebuild import Rebuilt
     from toothscan.reconstruct.deviations import Flank
     from toothscan.reconstruct.pipeline import Result
@@ -81,6 +82,7 @@ class FlankPart:
     side: str | None = None
     built: Rebuilt | None = None
     folder: str = ""
+    design: Design | None = None
     axes: FlankAxes | None = None
     topo: Topography | None = None
     verdict: Verdict | None = None
@@ -148,14 +150,15 @@ SECTIONS: list[tuple[str, Section]] = _sections()
 
 def write_report(result: Result, out_dir: str | Path, *, built: Rebuilt | None = None,
                  source: str = "", step: bool = False, nominal: Flank | None = None,
-                 side: str | None = None,
+                 side: str | None = None, design: Design | None = None,
                  settings: ReportSettings | None = None) -> ReportFiles:
     """The reconstruction's data files, its maps and the one report page (report.html) in
     ``out_dir``; ``built`` is the stored run it came from (None for a points CSV, named by
-    ``source``; ``nominal`` its nominal flank if a design was given, ``side`` its flank)."""
+    ``source``; ``nominal`` its nominal flank and ``design`` its design if one was given,
+    ``side`` its flank)."""
     if built is not None:
         return write_run_report([built], out_dir, step=step, settings=settings)
-    part = FlankPart(result, nominal, side=side)
+    part = FlankPart(result, nominal, side=side, design=design)
     return _write([part], Path(out_dir), source, step, settings or ReportSettings())
 
 
@@ -164,7 +167,7 @@ def run_parts(builts: Sequence[Rebuilt]) -> list[FlankPart]:
     there are several."""
     several = len(builts) > 1
     return [FlankPart(b.result, b.nominal, b.tooth, b.flank, b,
-                      f"tooth{b.tooth}-{b.flank}" if several else "") for b in builts]
+                      f"tooth{b.tooth}-{b.flank}" if several else "", b.design) for b in builts]
 
 
 def write_run_report(builts: Sequence[Rebuilt], out_dir: str | Path, *, step: bool = False,

@@ -121,9 +121,12 @@ def header(page: Page) -> str:
                  ["probe", _e(f"ball radius {part0.result.probe_radius:g} mm")],
                  ["plan", _e(_plan_text(page))]]
     else:
+        design = part0.design
         rows += [["points", _e(page.source or "arrays")],
-                 ["design", _e(getattr(part0.nominal, "name", None)
+                 ["design", _e(f"{design.name}, file {_file_name(design.source)}" if design
+                               else getattr(part0.nominal, "name", None)
                                or "(none: deviations from a best-fit surface)")],
+                 ["design hash", f"<code>{_e(design.hash[:16] if design else '—')}</code>"],
                  ["probe", _e(f"ball radius {part0.result.probe_radius:g} mm")],
                  ["scan", _e(f"{part0.result.scan.n_lines} lines, "
                              f"{len(part0.result.scan.centres)} points")]]
@@ -270,18 +273,20 @@ def _out_of_tolerance(part: FlankPart) -> set[tuple[int, int]]:
 
 # --- form terms -----------------------------------------------------------------------------
 
-def form_definitions(part: FlankPart) -> dict[str, tuple[str, str]]:
-    """Where and how each form term is read, and its sign, with the flank's edges in mm."""
+def form_definitions(part: FlankPart, with_mm: bool = True) -> dict[str, tuple[str, str]]:
+    """Where and how each form term is read, and its sign (with the flank's edges in mm)."""
     ax = part.axes
     fw, pl = ax.face_width, ax.profile_length
     mid_f, mid_p = ax.face(np.array(0.0)), ax.profile(np.array(0.0))
+    at_face = f" (face {mid_f:.1f} mm; root 0 mm, tip {pl:.1f} mm)" if with_mm else ""
+    at_profile = f" (profile {mid_p:.1f} mm; toe 0 mm, heel {fw:.1f} mm)" if with_mm else ""
     return {
         "offset": ("mean of the form over the flank (the crowning terms average to zero)",
                    "+ = material added all over"),
-        "pressure_angle": (f"half of tip minus root at mid face (face {mid_f:.1f} mm; root "
-                           f"0 mm, tip {pl:.1f} mm)", "+ = more material towards the tip"),
-        "spiral_angle": (f"half of heel minus toe at mid profile (profile {mid_p:.1f} mm; "
-                         f"toe 0 mm, heel {fw:.1f} mm)", "+ = more material towards the heel"),
+        "pressure_angle": (f"half of tip minus root at mid face{at_face}",
+                           "+ = more material towards the tip"),
+        "spiral_angle": (f"half of heel minus toe at mid profile{at_profile}",
+                         "+ = more material towards the heel"),
         "profile_crowning": ("centre minus the mean of tip and root, at mid face",
                              "+ = barrelled along the profile (centre high)"),
         "lengthwise_crowning": ("centre minus the mean of toe and heel, at mid profile",
@@ -296,7 +301,7 @@ def form_terms(page: Page) -> str:
     """The form terms of each flank with where and how each is read, its sign and, with a
     tolerance, its status."""
     parts = page.parts
-    defs = form_definitions(parts[0])
+    defs = form_definitions(parts[0], with_mm=len(parts) == 1)
     header = ["form term", "where and how it is read (form = the fitted polynomial)", "sign"]
     header += [f"{_e(p.label)}, µm" for p in parts]
     rows = []
@@ -310,6 +315,10 @@ def form_terms(page: Page) -> str:
     fits = "; ".join(
         f"{p.label}: {p.result.summary['form_fit']['points']} of {len(p.result.deviation.d)} "
         f"points" for p in parts if "form_fit" in p.result.summary)
+    if len(parts) > 1:
+        fits += ". Flank edges: " + "; ".join(
+            f"{p.label}: toe 0 / heel {p.axes.face_width:.1f} mm, root 0 / tip "
+            f"{p.axes.profile_length:.1f} mm" for p in parts)
     return f"""<h2>Form terms</h2>
 <p class="note">The deviation is split into the form, a polynomial in the flank's normalized
 coordinates (face: toe −1 … heel +1, profile: root −1 … tip +1; the edges of the flank, not

@@ -56,17 +56,18 @@ def reconstruct(points_csv: Path, probe_radius: float, design_path: Path | None,
         raise BadInput(f"--fit-tolerance {tolerance!r}: expected a positive number of µm")
     scan = read_points_csv(points_csv)
     val = read_points_csv(validation, min_lines=1) if validation is not None else None
-    nominal = None
+    nominal = design = None
     if design_path is not None:
         from toothscan.geometry.design import load_design
         from toothscan.geometry.flank import nominal_flank
 
-        nominal = nominal_flank(load_design(design_path), member=member, side=flank)
+        design = load_design(design_path)
+        nominal = nominal_flank(design, member=member, side=flank)
     opts = Options(segmentation=segmentation, flip=flip_normals,
                    tolerance=None if tolerance is None else tolerance * 1e-3)
     result = run(scan, probe_radius, nominal, val, opts=opts)
     files = write_report(result, output, source=str(points_csv), step=step, nominal=nominal,
-                         side=flank, settings=settings)
+                         side=flank, design=design, settings=settings)
     s = result.summary
     click.echo(f"{scan.n_lines} lines, {len(scan.centres)} points -> {output}/ "
                f"(wear area {wear_text(s)}, {s['toothscan']['time_s']:.2f} s)")
