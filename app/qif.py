@@ -22,6 +22,7 @@ from __future__ import annotations
 import datetime
 import uuid
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from xml.etree import ElementTree as ET
@@ -33,6 +34,7 @@ from toothscan.geometry.plan import ScanPlan
 if TYPE_CHECKING:
     from toothscan.acquisition.store import RunStore
     from toothscan.report import FlankPart, ReportSettings
+    from toothscan.tolerances import Item
 
 NS = "http://qifstandards.org/xsd/qif3"
 XSI = "http://www.w3.org/2001/XMLSchema-instance"
@@ -202,17 +204,25 @@ def _features(root: ET.Element, ids: Ids, parts: Sequence[FlankPart], plan: Scan
         out["item"].append(iid)
         out["grid_feet"].append((points, normals))
     if plan is not None and lines:
-        sets = _el(features, "NominalPointSets", n=len(lines))
-        out["nominal_sets"] = {}
-        for line, _, samples in lines:
-            target = plan.line(line.line_id)
-            idx = samples["idx"]
-            nps = _el(sets, "NominalPointSet", n=len(idx), id=(sid := ids.next()))
-            out["nominal_sets"][line.line_id] = sid
-            for j in idx:
-                mp = _el(nps, "MeasurePoint", id=ids.next())
-                _el(mp, "Point", _numbers(target.points[j]))
-                _el(mp, "Normal", _numbers(target.normals[j]))
+        out["nominal_sets"] = _nominal_sets(features, ids, plan, lines)
+    return out
+
+
+def _nominal_sets(features: ET.Element, ids: Ids, plan: ScanPlan, lines: list
+                  ) -> dict[int, str]:
+    """Per line, the plan's nominal points and normals of its measured targets; returns
+    line id -> point set id."""
+    sets = _el(features, "NominalPointSets", n=len(lines))
+    out = {}
+    for line, _, samples in lines:
+        target = plan.line(line.line_id)
+        idx = samples["idx"]
+        nps = _el(sets, "NominalPointSet", n=len(idx), id=(sid := ids.next()))
+        out[line.line_id] = sid
+        for j in idx:
+            mp = _el(nps, "MeasurePoint", id=ids.next())
+            _el(mp, "Point", _numbers(target.points[j]))
+            _el(mp, "Normal", _numbers(target.normals[j]))
     return out
 
 
@@ -228,70 +238,86 @@ def _grid_nominal(part: FlankPart) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(p, float).reshape(-1, 3), np.asarray(n, float).reshape(-1, 3)
 
 
-def _characteristics(root: ET.Element, ids: Ids, standard: str, parts: Sequence[FlankPart],
-                     features: dict[str, Any], settings: ReportSettings) -> list[list[dict]]:
-    """Form terms and grid points of every flank as user-defined linear characteristics;
-    returns per flank the list of (item id, value µm, status) for the results."""
+@dataclass
+class Char:
+    """One characteristic of one flank (index ``flank``): name, what is measured, value in µm
+    (NaN: not measured), the verdict item, the limit (lower, upper) µm, and its QIF ids."""
+
+    flank: int
+    name: str
+    what: str
+    value: float
+    item: Item | None
+    limit: tuple[float | None, float | None] | None
+    definition: str = ""
+    nominal: str = ""
+    id: str = ""
+
+
+def _chars_of(k: int, part: FlankPart, settings: ReportSettings) -> list[Char]:
+    """The form terms and the grid points of flank ``k``."""
     from toothscan.report_sections import form_definitions
 
-    chars = _el(root, "Characteristics")
-    _el(chars, "FormalStandardId", standard)
-    rows: list[list[dict]] = []
-    for k, part in enumerate(parts):
-        rows.append([])
-        verdict = {i.name: i for i in part.verdict.items} if part.verdict else {}
-        s = part.result.summary
-        defs = form_definitions(part)
-        for term, (where, sign) in defs.items():
-            rows[k].append({"name": f"{part.label}: {term.replace('_', ' ')}",
-                            "what": f"form term {term.replace('_', ' ')}: {where}; {sign}; "
-                                    "µm at the flank edge",
-                            "value": s["form_terms_um"][term], "item": verdict.get(f"form.{term}"),
-                            "limit": _limit(settings, part, "form", term)})
-        topo = part.topo
-        for j, p_mm in enumerate(topo.profile_mm):
-            for i, f_mm in enumerate(topo.face_mm):
-                rows[k].append({"name": f"{part.label}: grid {j}.{i}",
-                                "what": f"deviation from nominal along its normal at face "
-                                        f"{f_mm:.3f} mm from the toe, profile {p_mm:.3f} mm "
-                                        "from the root (material beyond nominal > 0)",
-                                "value": topo.values_um[j, i], "item": verdict.get(f"grid.{j}.{i}"),
-                                "limit": _limit(settings, part, "point", None)})
-    every = [c for flank in rows for c in flank]
-    cdefs = _el(chars, "CharacteristicDefinitions", n=len(every))
-    for c in every:
-        c["definition"] = ids.next()
-        d = _el(cdefs, "UserDefinedLinearCharacteristicDefinition", id=c["definition"])
-        _el(d, "Name", c["name"])
-        if c["limit"] is None:
-            _el(d, "NonTolerance", "MEASURED")
-        else:
-            tol = _el(d, "Tolerance")
-            lower, upper = c["limit"]
-            if upper is not None:
-                _el(tol, "MaxValue", repr(float(upper)), linearUnit="um")
-            if lower is not None:
-                _el(tol, "MinValue", repr(float(lower)), linearUnit="um")
-            _el(tol, "DefinedAsLimit", "false")
-        _el(d, "WhatToMeasure", c["what"])
-    cnoms = _el(chars, "CharacteristicNominals", n=len(every))
-    for k, flank in enumerate(rows):
-        for c in flank:
-            c["nominal"] = ids.next()
-            n = _el(cnoms, "UserDefinedLinearCharacteristicNominal", id=c["nominal"])
-            _el(n, "CharacteristicDefinitionId", c["definition"])
-            _el(_el(n, "FeatureNominalIds", n=1), "Id", features["nominal"][k])
-            _el(n, "Name", c["name"])
-            _el(n, "TargetValue", "0", linearUnit="um")
-    citems = _el(chars, "CharacteristicItems", n=len(every))
-    for k, flank in enumerate(rows):
-        for c in flank:
-            c["id"] = ids.next()
-            it = _el(citems, "UserDefinedLinearCharacteristicItem", id=c["id"])
-            _el(it, "Name", c["name"])
-            _el(_el(it, "FeatureItemIds", n=1), "Id", features["item"][k])
-            _el(it, "CharacteristicNominalId", c["nominal"])
-    return rows
+    verdict = {i.name: i for i in part.verdict.items} if part.verdict else {}
+    terms = part.result.summary["form_terms_um"]
+    out = [Char(k, f"{part.label}: {t.replace('_', ' ')}",
+                f"form term {t.replace('_', ' ')}: {where}; {sign}; µm at the flank edge",
+                terms[t], verdict.get(f"form.{t}"), _limit(settings, part, "form", t))
+           for t, (where, sign) in form_definitions(part).items()]
+    topo = part.topo
+    for j, p_mm in enumerate(topo.profile_mm):
+        for i, f_mm in enumerate(topo.face_mm):
+            out.append(Char(k, f"{part.label}: grid {j}.{i}",
+                            f"deviation from nominal along its normal at face {f_mm:.3f} mm "
+                            f"from the toe, profile {p_mm:.3f} mm from the root (material "
+                            "beyond nominal > 0)", float(topo.values_um[j, i]),
+                            verdict.get(f"grid.{j}.{i}"), _limit(settings, part, "point", None)))
+    return out
+
+
+def _definition(parent: ET.Element, c: Char) -> None:
+    d = _el(parent, "UserDefinedLinearCharacteristicDefinition", id=c.definition)
+    _el(d, "Name", c.name)
+    if c.limit is None:
+        _el(d, "NonTolerance", "MEASURED")
+    else:
+        tol = _el(d, "Tolerance")
+        lower, upper = c.limit
+        if upper is not None:
+            _el(tol, "MaxValue", repr(float(upper)), linearUnit="um")
+        if lower is not None:
+            _el(tol, "MinValue", repr(float(lower)), linearUnit="um")
+        _el(tol, "DefinedAsLimit", "false")
+    _el(d, "WhatToMeasure", c.what)
+
+
+def _characteristics(root: ET.Element, ids: Ids, standard: str, parts: Sequence[FlankPart],
+                     features: dict[str, Any], settings: ReportSettings) -> list[Char]:
+    """Form terms and grid points of every flank as user-defined linear characteristics
+    (definitions, nominals, items); returns them for the results."""
+    chars = [c for k, part in enumerate(parts) for c in _chars_of(k, part, settings)]
+    block = _el(root, "Characteristics")
+    _el(block, "FormalStandardId", standard)
+    defs = _el(block, "CharacteristicDefinitions", n=len(chars))
+    for c in chars:
+        c.definition = ids.next()
+        _definition(defs, c)
+    noms = _el(block, "CharacteristicNominals", n=len(chars))
+    for c in chars:
+        c.nominal = ids.next()
+        n = _el(noms, "UserDefinedLinearCharacteristicNominal", id=c.nominal)
+        _el(n, "CharacteristicDefinitionId", c.definition)
+        _el(_el(n, "FeatureNominalIds", n=1), "Id", features["nominal"][c.flank])
+        _el(n, "Name", c.name)
+        _el(n, "TargetValue", "0", linearUnit="um")
+    items = _el(block, "CharacteristicItems", n=len(chars))
+    for c in chars:
+        c.id = ids.next()
+        it = _el(items, "UserDefinedLinearCharacteristicItem", id=c.id)
+        _el(it, "Name", c.name)
+        _el(_el(it, "FeatureItemIds", n=1), "Id", features["item"][c.flank])
+        _el(it, "CharacteristicNominalId", c.nominal)
+    return chars
 
 
 def _limit(settings: ReportSettings, part: FlankPart, kind: str, term: str | None
@@ -305,39 +331,13 @@ def _limit(settings: ReportSettings, part: FlankPart, kind: str, term: str | Non
 
 def _results(root: ET.Element, ids: Ids, info: dict[str, Any], built: Any,
              resources: tuple[str, str], parts: Sequence[FlankPart], lines: list,
-             features: dict[str, Any], chars: list[list[dict]]) -> None:
+             features: dict[str, Any], chars: list[Char]) -> None:
     device, software = resources
     results = _el(root, "Results")
     mr = _el(_el(results, "MeasurementResultsSet", n=1), "MeasurementResults", id=ids.next())
-    trace = _el(mr, "InspectionTraceability")
-    _el(trace, "ReportNumber", built.run_id)
-    sessions = info["sessions"]
-    if sessions and sessions[0].get("started") is not None:
-        _el(trace, "InspectionStart", _time(sessions[0]["started"]))
-    if sessions and sessions[-1].get("stopped") is not None:
-        _el(trace, "InspectionEnd", _time(sessions[-1]["stopped"]))
-    _el(_el(_el(trace, "InspectionSoftwareItems"), "AnalysisSoftware", n=1), "Id", software)
-    if info.get("operator"):
-        _el(_el(trace, "InspectionOperator"), "Name", info["operator"])
-    _el(trace, "ReportPreparationDate", _time(datetime.datetime.now(datetime.UTC).timestamp()))
-    _attributes(trace, {"run_id": built.run_id, "status": info["status"],
-                        "reason": info.get("reason") or "", "design_hash": info["design_hash"],
-                        "created": repr(float(info["created"])),
-                        "probe_radius": repr(float(info["probe_radius"]))})
-    measured = _el(mr, "MeasuredFeatures", n=len(parts))
+    _traceability(_el(mr, "InspectionTraceability"), info, built.run_id, software)
     set_ids: dict[int, str] = {line.line_id: ids.next() for line, _, _ in lines}
-    feature_meas = []
-    for k, part in enumerate(parts):
-        fm = _el(measured, "PointDefinedSurfaceFeatureMeasurement", id=(fid := ids.next()))
-        feature_meas.append(fid)
-        _el(fm, "FeatureItemId", features["item"][k])
-        mine = [set_ids[line.line_id] for line, _, _ in lines
-                if (line.tooth, line.flank) == (part.tooth, part.side)]
-        if mine:
-            pl = _el(fm, "PointList", n=len(mine))
-            for sid in mine:
-                _el(pl, "WholePointSetId", sid)
-        _measured_grid(fm, ids, part, *features["grid_feet"][k])
+    feature_meas = _measured_features(mr, ids, parts, lines, features, set_ids)
     sets = _el(mr, "MeasuredPointSets", n=len(lines))
     for line, attempt, samples in lines:
         _point_set(sets, set_ids[line.line_id], line, attempt, samples, info, device,
@@ -352,6 +352,45 @@ def _results(root: ET.Element, ids: Ids, info: dict[str, Any], built: Any,
                "ActualComponent", id=cid)
     _el(comp, "SerialNumber", (info.get("part") or {}).get("serial", ""))
     _el(_el(comp, "Status"), "InspectionStatusEnum", overall)
+
+
+def _traceability(trace: ET.Element, info: dict[str, Any], run_id: str, software: str) -> None:
+    """Report number (the run id), inspection start and end, software, operator; the run's
+    own fields as attributes (read back by toothscan.qif_read)."""
+    _el(trace, "ReportNumber", run_id)
+    sessions = info["sessions"]
+    if sessions and sessions[0].get("started") is not None:
+        _el(trace, "InspectionStart", _time(sessions[0]["started"]))
+    if sessions and sessions[-1].get("stopped") is not None:
+        _el(trace, "InspectionEnd", _time(sessions[-1]["stopped"]))
+    _el(_el(_el(trace, "InspectionSoftwareItems"), "AnalysisSoftware", n=1), "Id", software)
+    if info.get("operator"):
+        _el(_el(trace, "InspectionOperator"), "Name", info["operator"])
+    _el(trace, "ReportPreparationDate", _time(datetime.datetime.now(datetime.UTC).timestamp()))
+    _attributes(trace, {"run_id": run_id, "status": info["status"],
+                        "reason": info.get("reason") or "", "design_hash": info["design_hash"],
+                        "created": repr(float(info["created"])),
+                        "probe_radius": repr(float(info["probe_radius"]))})
+
+
+def _measured_features(mr: ET.Element, ids: Ids, parts: Sequence[FlankPart], lines: list,
+                       features: dict[str, Any], set_ids: dict[int, str]) -> list[str]:
+    """One measured surface per flank: its point sets and its measured grid points; returns
+    their ids."""
+    measured = _el(mr, "MeasuredFeatures", n=len(parts))
+    out = []
+    for k, part in enumerate(parts):
+        fm = _el(measured, "PointDefinedSurfaceFeatureMeasurement", id=(fid := ids.next()))
+        out.append(fid)
+        _el(fm, "FeatureItemId", features["item"][k])
+        mine = [set_ids[line.line_id] for line, _, _ in lines
+                if (line.tooth, line.flank) == (part.tooth, part.side)]
+        if mine:
+            pl = _el(fm, "PointList", n=len(mine))
+            for sid in mine:
+                _el(pl, "WholePointSetId", sid)
+        _measured_grid(fm, ids, part, *features["grid_feet"][k])
+    return out
 
 
 def _measured_grid(fm: ET.Element, ids: Ids, part: FlankPart, points: np.ndarray,
@@ -387,21 +426,19 @@ def _point_set(sets: ET.Element, sid: str, line: Any, attempt: int, samples: np.
     _el(mps, "MeasurementDeviceId", device)
 
 
-def _measured_characteristics(mr: ET.Element, ids: Ids, chars: list[list[dict]],
+def _measured_characteristics(mr: ET.Element, ids: Ids, chars: list[Char],
                               feature_meas: list[str]) -> None:
-    every = [(k, c) for k, flank in enumerate(chars) for c in flank]
-    cm = _el(_el(mr, "MeasuredCharacteristics"), "CharacteristicMeasurements", n=len(every))
-    for k, c in every:
+    cm = _el(_el(mr, "MeasuredCharacteristics"), "CharacteristicMeasurements", n=len(chars))
+    for c in chars:
         m = _el(cm, "UserDefinedLinearCharacteristicMeasurement", id=ids.next())
-        item = c["item"]
-        measured = c["value"] is not None and np.isfinite(c["value"])
-        status = ("NOT_ANALYZED" if item is None and measured else
-                  "INDETERMINATE" if not measured else STATUS.get(item.status, "INDETERMINATE"))
+        measured = np.isfinite(c.value)
+        status = ("INDETERMINATE" if not measured else "NOT_ANALYZED" if c.item is None
+                  else STATUS.get(c.item.status, "INDETERMINATE"))
         _el(_el(m, "Status"), "CharacteristicStatusEnum", status)
-        _el(m, "CharacteristicItemId", c["id"])
-        _el(_el(m, "FeatureMeasurementIds", n=1), "Id", feature_meas[k])
+        _el(m, "CharacteristicItemId", c.id)
+        _el(_el(m, "FeatureMeasurementIds", n=1), "Id", feature_meas[c.flank])
         if measured:
-            _el(m, "Value", repr(round(float(c["value"]), 6)), linearUnit="um")
+            _el(m, "Value", repr(round(float(c.value), 6)), linearUnit="um")
 
 
 def write_qif(store: RunStore, parts: Sequence[FlankPart], settings: ReportSettings,
