@@ -1,6 +1,7 @@
-"""The ``toothscan`` command line: one click group; subcommands live in ``acquisition/commands``.
+"""The ``toothscan`` command line: one click group; subcommands live in ``commands/``.
 
-Exit codes: 0 success, 1 run failed, 2 bad input (one line on stderr, no traceback).
+Exit codes: 0 success, 1 run failed, 2 bad input (one line on stderr, no traceback), 3
+measured and out of tolerance.
 """
 
 from __future__ import annotations
@@ -23,14 +24,14 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("scan", "resume", "Continue an interrupted, aborted or failed run."),
     ("runs", "runs", "List the runs of a store."),
     ("runs", "show", "Show one run: summary, sessions, lines and faults."),
-    ("transfer", "export", "Export a run as CSV or JSONL."),
-    ("transfer", "import", "Import a run from JSONL or CSV."),
+    ("transfer", "export", "Export a run as CSV, JSONL or QIF 3.0 results."),
+    ("transfer", "import", "Import a run from JSONL, CSV or QIF."),
     ("reprocess", "reprocess", "Rebuild a stored run offline: model, files and report."),
     ("simulate", "simulate", "Serve a simulated instrument until stopped."),
     ("instrument", "instrument", "Identify an instrument, show its status, or home it."),
     ("reconstruct", "reconstruct", "Reconstruct a scan given as a points CSV."),
     ("demo", "demo", "The whole job on the embedded defaults, end to end."),
-    ("report", "report", "Rebuild a stored run offline and write its report."),
+    ("report", "report", "Rebuild a stored run offline and write its report (and verdict)."),
 ]
 
 

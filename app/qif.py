@@ -105,6 +105,7 @@ def qif_document(store: RunStore, parts: Sequence[FlankPart], settings: ReportSe
     plan = ScanPlan.from_dict(info["plan"], "stored plan") if info.get("plan") else None
     lines = list(store.committed_lines(built.run_id))
     features = _features(root, ids, parts, plan, lines)
+    features["roles"] = {ln.id: ln.role for ln in plan.lines} if plan is not None else {}
     chars = _characteristics(root, ids, standard, parts, features, settings)
     _results(root, ids, info, built, (device, software), parts, lines, features, chars)
     root.set("idMax", str(ids.last))
@@ -341,7 +342,8 @@ def _results(root: ET.Element, ids: Ids, info: dict[str, Any], built: Any,
     sets = _el(mr, "MeasuredPointSets", n=len(lines))
     for line, attempt, samples in lines:
         _point_set(sets, set_ids[line.line_id], line, attempt, samples, info, device,
-                   features.get("nominal_sets", {}).get(line.line_id))
+                   features.get("nominal_sets", {}).get(line.line_id),
+                   features["roles"].get(line.line_id))
     _measured_characteristics(mr, ids, chars, feature_meas)
     statuses = [p.verdict.status for p in parts if p.verdict is not None]
     overall = ("NOT_CALCULATED" if not statuses else
@@ -409,10 +411,11 @@ def _measured_grid(fm: ET.Element, ids: Ids, part: FlankPart, points: np.ndarray
 
 
 def _point_set(sets: ET.Element, sid: str, line: Any, attempt: int, samples: np.ndarray,
-               info: dict[str, Any], device: str, nominal_set: str | None) -> None:
+               info: dict[str, Any], device: str, nominal_set: str | None,
+               role: str | None) -> None:
     mps = _el(sets, "MeasuredPointSet", count=len(samples), id=sid)
     _attributes(mps, {"line_id": int(line.line_id), "tooth": int(line.tooth),
-                      "flank": line.flank, "attempt": int(attempt),
+                      "flank": line.flank, "role": role, "attempt": int(attempt),
                       "n_targets": int(line.n_targets),
                       "index": " ".join(map(str, samples["idx"].tolist())),
                       "seq": " ".join(map(str, samples["seq"].tolist())),

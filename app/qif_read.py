@@ -41,6 +41,7 @@ class QifLine:
     seq: np.ndarray
     xyz: np.ndarray
     normals: np.ndarray | None
+    role: str = ""
 
 
 @dataclass
@@ -165,7 +166,7 @@ def _line(r: _Reader, node: ET.Element) -> QifLine:
     if r.text(node, "q:Compensated") not in ("false", "0"):
         raise r.fail(f"point set {node.get('id')}: compensated points (toothscan imports "
                      "probe centres)")
-    return QifLine(*line, index, seq, xyz, normals)
+    return QifLine(*line, index, seq, xyz, normals, a.get("role", ""))
 
 
 def import_qif(store: RunStore, path: str | Path) -> str:

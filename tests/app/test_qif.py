@@ -108,6 +108,7 @@ def test_the_reader_gives_the_nominal_and_measured_sets(exported):
     assert qif.part == {"serial": "P-severe"} and qif.operator == "anna"
     assert qif.probe_radius == 1.0 and qif.instrument["model"] == "toothscan-sim"
     assert len(qif.lines) == 21 and all(len(ln.xyz) == 31 for ln in qif.lines)
+    assert [ln.role for ln in qif.lines].count("validation") == 4
     root = ET.parse(exported / "severe.qif").getroot()
     nominal = root.findall(f"{Q}Features/{Q}NominalPointSets/{Q}NominalPointSet")
     assert len(nominal) == 21
