@@ -1,5 +1,5 @@
 """Small SVG charts for the report: raster maps (an embedded PNG) with contours, marks and a
-colour bar, triangle maps, and line charts.
+colour bar, and line charts.
 
 Plain functions over arrays that return SVG text, with no plotting library behind them (the
 report is written in a fraction of the time matplotlib takes to import). Coordinates are
@@ -98,19 +98,6 @@ class Frame:
         parts.append(f'<text x="{cx}" y="{self.y0 - 12}" text-anchor="middle" '
                      f'font-family="sans-serif" font-size="13">{html.escape(title)}</text>')
         return "".join(parts)
-
-
-def triangle_map(xy: np.ndarray, faces: np.ndarray, colours: list[str], frame: Frame,
-                 labels: tuple[str, str, str]) -> str:
-    """The triangles ``faces`` (F, 3) of the points ``xy`` (V, 2) filled with one colour each,
-    in ``frame``, with axes labelled (x, y, title)."""
-    sx, sy = frame.px(xy[:, 0], xy[:, 1])
-    tri = np.stack([sx[faces], sy[faces]], axis=-1)
-    polys = "".join(
-        f'<polygon points="{t[0, 0]:.1f},{t[0, 1]:.1f} {t[1, 0]:.1f},{t[1, 1]:.1f} '
-        f'{t[2, 0]:.1f},{t[2, 1]:.1f}" fill="{c}" stroke="{c}" stroke-width="0.4"/>'
-        for t, c in zip(tri, colours, strict=True))
-    return polys + frame.axes(*labels)
 
 
 def raster(field: np.ndarray, vmin: float, vmax: float, frame: Frame) -> str:
