@@ -315,6 +315,10 @@ def form_terms(page: Page) -> str:
     fits = "; ".join(
         f"{p.label}: {p.result.summary['form_fit']['points']} of {len(p.result.deviation.d)} "
         f"points" for p in parts if "form_fit" in p.result.summary)
+    coarse = [p.label for p in parts if not p.result.segmentation.determined]
+    if coarse:
+        fits += (f". On {', '.join(coarse)} the wear could not be told from the form (too few "
+                 "points per line, see the segmentation): the terms there include the wear")
     if len(parts) > 1:
         fits += ". Flank edges: " + "; ".join(
             f"{p.label}: toe 0 / heel {p.axes.face_width:.1f} mm, root 0 / tip "

@@ -110,6 +110,7 @@ def test_a_coarse_grid_says_the_wear_area_is_not_determined(sim_runs, tmp_path, 
     assert np.nanmin(values) < -6.0  # the band, plainly visible
     page = (tmp_path / "report.html").read_text()
     assert "not determined: 5 points per line" in page and "wear area 0.0 %" not in page
+    assert "the terms there include the wear" in page
 
 
 @pytest.mark.slow
