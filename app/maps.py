@@ -39,6 +39,7 @@ RASTER = (96, 48)  # samples along the face width and along the profile
 MAP = (420, 210)  # plot area of a flank map, px
 AXES = ("face width from the toe, mm", "profile from the root, mm")
 LEGEND_H = 48  # px below the axes for a legend of three lines
+ERRORS_W = 460  # plot width of the validation-error chart, px
 
 
 @dataclass
@@ -170,12 +171,12 @@ def errors_chart(result: Result) -> str:
     values = np.concatenate([s[1][np.isfinite(s[1])] for s in series]) if n else np.ones(1)
     lo = np.floor(np.log10(values.min())) if values.size else -1.0
     hi = np.ceil(np.log10(values.max())) if values.size else 1.0
-    frame = Frame(-0.5, max(n - 0.5, 0.5), float(lo), float(max(hi, lo + 1)), w=PANEL[0],
+    frame = Frame(-0.5, max(n - 0.5, 0.5), float(lo), float(max(hi, lo + 1)), w=ERRORS_W,
                   log_y=True)
-    title = (f"error at the validation lines: {int(inside.sum())} points inside the measured "
-             f"area, {int((~inside).sum())} outside")
+    title = (f"validation lines: {int(inside.sum())} points inside the measured area, "
+             f"{int((~inside).sum())} outside")
     body = line_chart(series, frame, ("validation point", "normal distance to model, µm", title))
-    return document(body, MARGIN[0] + PANEL[0] + MARGIN[2], MARGIN[1] + PANEL[1] + MARGIN[3])
+    return document(body, MARGIN[0] + ERRORS_W + MARGIN[2], MARGIN[1] + PANEL[1] + MARGIN[3])
 
 
 def flank_maps(result: Result, field: SurfaceField, topo: Topography, out: Path, label: str,
