@@ -23,6 +23,7 @@ from toothscan.acquisition.store import RunStore
 from toothscan.geometry.correction import Correction, FlankData, fit_correction, unknowns
 from toothscan.geometry.design import Design
 from toothscan.geometry.errors import BadInput
+from toothscan.geometry.files import check_output, write_text
 from toothscan.geometry.variables import changed_design, default_variables, value
 from toothscan.rebuild import Rebuilt, rebuild, run_design
 
@@ -236,16 +237,10 @@ def to_json(rc: RunCorrection, corrected: Path) -> dict[str, Any]:
 
 def write_correction(rc: RunCorrection, corrected: str | Path, source: str) -> dict[str, Path]:
     """The corrected design at ``corrected`` and correction.json beside it."""
-    path = Path(corrected)
-    if path.is_dir():
-        raise BadInput(f"{path}: is a directory, expected the corrected design's file name")
+    path = check_output(corrected, "corrected design")
     _, text = changed_design(rc.design, rc.member, rc.correction.changes(), header(rc, source))
     report = path.parent / CORRECTION_JSON
     data = json.dumps(to_json(rc, path), indent=1, allow_nan=False)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
-        report.write_text(data)
-    except OSError as exc:
-        raise BadInput(f"{exc.filename or path}: cannot write: {exc.strerror or exc}") from None
+    write_text(path, text, "corrected design")
+    write_text(report, data, "correction.json")
     return {"design": path, "correction": report}

@@ -132,6 +132,14 @@ GOALS = [
      "correction_worst", {"member": "pinion", "scenario": "severe"}, "after/before"),
     ("sensitivity matrix, 10 variables, 17 x 31 points, + solve < 2 s (pinion)",
      "correction_speed", {"member": "pinion", "what": "matrix + solve"}, "time s"),
+    ("new: every form term within 0.1 µm of the simulator's (worst error / bound <= 1)",
+     "reconstruct_form_terms", {"scenario": "new"}, "worst error / bound"),
+    ("mild: every form term within 20 % or 0.2 µm", "reconstruct_form_terms",
+     {"scenario": "mild"}, "worst error / bound"),
+    ("severe: every form term within 20 % or 0.2 µm", "reconstruct_form_terms",
+     {"scenario": "severe"}, "worst error / bound"),
+    ("pitted: every form term within 20 % or 0.2 µm", "reconstruct_form_terms",
+     {"scenario": "pitted"}, "worst error / bound"),
 ]
 
 

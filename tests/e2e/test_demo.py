@@ -13,15 +13,38 @@ from xml.etree import ElementTree
 import numpy as np
 import pytest
 
+from tests.app.qif_schema import validate
 from toothscan.acquisition.store import RunStore
 from toothscan.demo import run_demo
+from toothscan.examples import NEW_GEAR_TOLERANCE, example
+from toothscan.report import ReportSettings
+from toothscan.tolerances import load_tolerance
 
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("demo")
+    settings = ReportSettings(load_tolerance(str(example(NEW_GEAR_TOLERANCE))))
     return run_demo(out, lines=7, points=13, validation=2, accel=None, progress=False,
-                    say=lambda _: None), out
+                    say=lambda _: None, settings=settings), out
+
+
+def test_the_severe_demo_fails_the_new_gear_tolerance(demo) -> None:
+    res, out = demo
+    assert res.files.status == "fail" and res.summary["verdict"]["status"] == "fail"
+    assert "wear.area_percent" in res.summary["verdict"]["failing"]
+    assert '<span class="badge fail">FAIL</span>' in (out / "report.html").read_text()
+
+
+def test_the_demo_run_exports_valid_qif(demo, tmp_path: Path) -> None:
+    res, out = demo
+    qif = tmp_path / "demo.qif"
+    cmd = [sys.executable, "-m", "toothscan.cli", "export", res.run_id, "--db",
+           str(out / "runs.db"), "--format", "qif", "-o", str(qif), "--tolerance",
+           str(example(NEW_GEAR_TOLERANCE))]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    validate(qif)
 
 
 def test_offline_reprocessing_gives_the_live_model(demo) -> None:
@@ -33,7 +56,7 @@ def test_offline_reprocessing_gives_the_live_model(demo) -> None:
 def test_report_files_and_figures(demo) -> None:
     res, out = demo
     for name in ("report.html", "model.json", "mesh.ply", "segmentation.json", "deviations.csv",
-                 "summary.json", "plan.png", "deviation.svg", "segmentation.svg", "errors.svg",
+                 "summary.json", "plan.png", "topography.svg", "segmentation.svg", "errors.svg",
                  "run.json", "runs.db", "run.jsonl", "plan.json"):
         assert (out / name).stat().st_size > 0, name
     for png in out.glob("*.png"):
@@ -41,11 +64,12 @@ def test_report_files_and_figures(demo) -> None:
     for svg in out.glob("*.svg"):  # well-formed XML with an SVG root
         assert ElementTree.parse(svg).getroot().tag == "{http://www.w3.org/2000/svg}svg"
     page = (out / "report.html").read_text()
-    for section in ("Design and plan", "Comparison", "Deviation topography", "form term",
-                    "Wear segmentation", "Errors at the validation lines", "Faults",
-                    "Line timings"):
-        assert section in page, section
-    for img in ("plan.png", "deviation.svg", "segmentation.svg", "errors.svg"):
+    sections = ["Topography", "Form terms", "Wear segmentation", "Errors at the validation lines",
+                "Design and plan", "Faults", "Line timings",
+                "Appendix A. Comparison with the source paper"]
+    at = [page.index(f">{section}") for section in sections]
+    assert at == sorted(at)  # in this order, the source paper's table last
+    for img in ("plan.png", "topography.svg", "segmentation.svg", "errors.svg"):
         assert f'src="{img}"' in page
     summary = json.loads((out / "summary.json").read_text())
     assert summary["toothscan"]["points"] >= 7 * 13
