@@ -72,6 +72,6 @@ def fair_surface(surf: NurbsSurface, cap: float) -> tuple[NurbsSurface, dict[str
     move = 0.5 * (moves[0] + moves[1])
     norm = np.linalg.norm(move, axis=-1, keepdims=True)
     move *= np.minimum(1.0, cap / np.maximum(norm, 1e-300))
-    info = {"faired_vertices": int(flagged.sum()),
+    info = {"applied": True, "faired_vertices": int(flagged.sum()),
             "max_move_um": float(np.linalg.norm(move, axis=-1).max() * 1e3)}
     return surf.with_net(ctrl + move), info

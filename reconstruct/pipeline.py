@@ -2,9 +2,12 @@
 tooth surface out.
 
 Steps: probe compensation (4.1), triangulation (4.2), inertia normals (4.3), deviation
-surface and segmentation (4.4, 4.8), bicubic NURBS with capped Farin fairing and the revised
-local interpolation in the wear regions (4.5, 4.6), the area-weighted baseline and the error
-metrics (4.7). mm and rad inside; the summaries report µm.
+surface and segmentation (4.4, 4.8), the bicubic NURBS model (4.5): a penalized B-spline fit
+of the deviation from the base surface with its smoothing chosen by REML, then the revised
+local interpolation where the data demand it (wear points the smooth fit misses by more than
+the tolerance: sharp pits), or the source paper's near-interpolating fit with capped Farin
+fairing (4.6) and local interpolation of every wear point; the area-weighted baseline and the
+error metrics (4.7). mm and rad inside; the summaries report µm.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -38,6 +41,7 @@ from toothscan.reconstruct.mesh import (
     triangulate_lines,
 )
 from toothscan.reconstruct.nurbs import (
+    DEGREE,
     NurbsSurface,
     averaged_knots,
     chord_parameters,
@@ -52,12 +56,21 @@ from toothscan.reconstruct.segment import (
     segment_improved,
     segment_papers,
 )
+from toothscan.reconstruct.smoothing import (
+    BAND_LEVEL,
+    BAND_Z,
+    PenalizedFit,
+    penalized_fit,
+    uniform_knots,
+)
 
 UM = 1e3  # µm per mm
 ERROR_KEYS = ("mean_de_um", "max_de_um", "mean_normal_um", "max_normal_um")
 MAX_TILT = 0.01  # rad: largest refinement of a nominal normal by the mesh normal
 NOMINAL_MAX_CTRL = 64  # initial net per direction of the nominal-parameter fit
 PRIOR_RIDGE = 1e-2  # smoothness of the deviation from the nominal prior (relative)
+SMOOTH_MAX_CTRL = 48  # control points per direction of the penalized (REML) fit at most
+BAND_SAMPLE = 20000  # points at most at which the summary's band figures are taken
 OUTSIDE_FRACTION = 0.01  # validation points further beyond the mesh boundary (x median edge)
 
 
@@ -65,15 +78,23 @@ OUTSIDE_FRACTION = 0.01  # validation points further beyond the mesh boundary (x
 class Options:
     """Choices of the pipeline. Lengths in mm.
 
-    segmentation: "auto" (improved), "improved" or "papers". tolerance: local-interpolation
-    tolerance (default max(3 sigma, 0.1 µm)). fair_cap: fairing cap in noise sigmas.
-    max_ctrl: control points per direction at most (larger scans are approximated).
-    flip: without nominal normals, the material lies on the (root to tip) x (toe to heel)
-    side (a concave gear flank). parametrization: "auto" (nominal where the nominal flank
-    is known, else chord), "chord" (the source paper) or "nominal" (needs the nominal flank).
+    segmentation: "auto" (improved), "improved" or "papers". fit: "reml" (penalized fit of
+    the deviation, smoothing by REML; local interpolation where the smooth fit misses wear
+    points by more than the tolerance) or "interpolating" (the source paper: a
+    near-interpolating net, fairing, local interpolation of every wear point). fairing:
+    "auto" (with the interpolating fit only: the REML fit's penalty already fairs the net,
+    with the strength the data choose), "on" or "off". tolerance:
+    local-interpolation tolerance (default max(3 sigma, 0.1 µm)). fair_cap: fairing cap in
+    noise sigmas. max_ctrl: control points per direction at most (larger scans are
+    approximated). flip: without nominal normals, the material lies on the (root to tip) x
+    (toe to heel) side (a concave gear flank). parametrization: "auto" (nominal where the
+    nominal flank is known, else chord), "chord" (the source paper) or "nominal" (needs the
+    nominal flank).
     """
 
     segmentation: str = "auto"
+    fit: str = "reml"
+    fairing: str = "auto"
     tolerance: float | None = None
     fair_cap: float = 3.0
     max_ctrl: int = 200
@@ -109,6 +130,14 @@ class Result:
     summary: dict[str, Any]
     validation: dict[str, Any] = field(default_factory=dict)
     dense_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    smooth: PenalizedFit | None = None
+
+    def band(self, uv: np.ndarray) -> np.ndarray | None:
+        """Half-width (mm) of the model's pointwise 95 % uncertainty band at uv (N, 2) along
+        the normal (docs/reconstruction.md §4.5); None for the interpolating fit."""
+        if self.smooth is None:
+            return None
+        return BAND_Z * self.smooth.standard_error(np.atleast_2d(uv))
 
 
 def nominal_normals(scan: Scan, flank: Flank | None) -> np.ndarray | None:
@@ -254,17 +283,19 @@ def nominal_parameters(dev: DeviationSurface, flank: Flank, terms: dict[str, flo
 
 def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
               prior: tuple[np.ndarray, np.ndarray] | None = None) -> NurbsSurface:
-    """Bicubic surface through the points.
+    """The source paper's near-interpolating bicubic surface through the points
+    (``Options(fit="interpolating")``).
 
     Chord-length parameters (the source paper): global interpolation on grids, least squares
     otherwise. With a ``prior`` (uv (K, 2), points (K, 3): the nominal flank plus its fitted
     form terms on a grid over the parameter square) the parameters are the nominal
     (profile, face) of the points; the surface is the prior's fit plus a least-squares
     deviation net (about one control point per data point) whose second differences are
-    penalized, so that where few points were measured it follows the prior. Contact lines
-    end on different edges of the flank, so the index-aligned chord parametrization kinks
-    where the line ends turn a corner of the flank and its interpolant leaves the flank by
-    several µm between lines; the nominal coordinates are a smooth chart of the whole flank.
+    penalized with a fixed weight, so that where few points were measured it follows the
+    prior. Contact lines end on different edges of the flank, so the index-aligned chord
+    parametrization kinks where the line ends turn a corner of the flank and its interpolant
+    leaves the flank by several µm between lines; the nominal coordinates are a smooth chart
+    of the whole flank.
     """
     if prior is not None:
         n = int(np.clip(np.sqrt(len(points)), 4, min(max_ctrl, NOMINAL_MAX_CTRL)))
@@ -283,6 +314,49 @@ def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
     tu = averaged_knots(np.quantile(uv[:, 0], np.linspace(0, 1, nu)), nu)
     tv = averaged_knots(np.unique(uv[:, 1]), nv)
     return fit_scattered(uv, points, tu, tv)
+
+
+def smoothing_knots(scan: Scan, max_ctrl: int) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform knots of the penalized fit: a control point per point along the lines (u) and
+    per line across them (v), plus the degree, 8 to ``SMOOTH_MAX_CTRL`` per direction (the
+    penalty, not the net, sets the flexibility)."""
+    cap = min(max_ctrl, SMOOTH_MAX_CTRL)
+    nu = int(np.clip(np.median(scan.counts) + DEGREE, 8, cap))
+    nv = int(np.clip(1.5 * scan.n_lines + DEGREE, 8, cap))
+    return uniform_knots(nu), uniform_knots(nv)
+
+
+def surface_prior(surf: NurbsSurface, n_prior: int) -> tuple[np.ndarray, np.ndarray]:
+    """A surface sampled on an n_prior x n_prior grid of (u, v): (uv (K, 2), points (K, 3))."""
+    g = np.linspace(0.0, 1.0, n_prior)
+    gu, gv = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))
+    uv = np.stack([gu, gv], axis=1)
+    return uv, surf.points(uv)
+
+
+class SmoothFit(NamedTuple):
+    """The penalized fit's model (base plus the smoothed deviation net), the fit itself and
+    the misfit (N,) mm: the points' deviation from the base along its normal minus the fit."""
+
+    model: NurbsSurface
+    fit: PenalizedFit
+    misfit: np.ndarray
+
+
+def fit_smooth(points: np.ndarray, uv: np.ndarray, base: NurbsSurface, orient: np.ndarray
+               ) -> SmoothFit:
+    """Base surface plus a penalized B-spline fit of the points' deviation from it, smoothing
+    by REML (docs/reconstruction.md §4.5). The scalar deviation y = (p - base(uv)) . n chooses
+    λ_u, λ_v (and the sharp features' κ), σ̂ and the band; the three components of
+    p - base(uv) are fitted with the same smoothing, so the model is one bicubic NURBS on
+    the base's knots."""
+    resid = points - base.points(uv)
+    n = base.normals(uv)
+    n *= np.where(np.einsum("ij,ij->i", n, orient) < 0, -1.0, 1.0)[:, None]
+    y = np.einsum("ij,ij->i", resid, n)
+    fit = penalized_fit(uv, y, base.knots_u, base.knots_v, extra=resid)
+    model = base.with_net(base.control + fit.coef[..., 1:])
+    return SmoothFit(model, fit, y - fit.values(uv))
 
 
 def segment_surface(comp: Compensated, dev: DeviationSurface, opts: Options,
@@ -309,6 +383,12 @@ def build_surface(
     """Run docs/reconstruction.md §4.1-§4.6 and §4.8 on a scan (no validation metrics; see
     :func:`reconstruct`)."""
     opts = opts or Options()
+    if opts.parametrization not in ("auto", "chord", "nominal"):
+        raise BadInput(f"parametrization {opts.parametrization!r}: use auto, chord or nominal")
+    if opts.fit not in ("reml", "interpolating"):
+        raise BadInput(f"fit {opts.fit!r}: use reml or interpolating")
+    if opts.fairing not in ("auto", "on", "off"):
+        raise BadInput(f"fairing {opts.fairing!r}: use auto, on or off")
     t0 = time.perf_counter()
     normals, reference = scan.normals, None
     if flank is not None:
@@ -317,26 +397,41 @@ def build_surface(
     t_comp = time.perf_counter() - t0
     uv = parameters(scan, comp.points)
     orient = comp.normals if comp.nominal_normals is None else comp.nominal_normals
+    best_fit = robust_fit(comp.points, uv) if flank is None else None
     dev = (against_nominal(comp.points, flank) if flank is not None
-           else against_best_fit(comp.points, uv, orient))
+           else against_best_fit(comp.points, uv, orient, best_fit))
     sigma = max(noise_sigma(dev.d, scan.offsets), 1e-5)
     seg = segment_surface(comp, dev, opts, sigma)
     wear_v = seg.wear_vertices(comp.faces, len(comp.points))
     terms, form = split_form(dev.face, dev.profile, dev.d, ~wear_v, sigma)
 
-    if opts.parametrization not in ("auto", "chord", "nominal"):
-        raise BadInput(f"parametrization {opts.parametrization!r}: use auto, chord or nominal")
     nominal_uv = opts.parametrization != "chord" and flank is not None
     prior = None
+    n_prior = 2 * int(np.clip(np.sqrt(len(uv)), 4, NOMINAL_MAX_CTRL))
     if nominal_uv:
-        n_prior = 2 * int(np.clip(np.sqrt(len(uv)), 4, NOMINAL_MAX_CTRL))
         uv, prior = nominal_parameters(dev, flank, terms, n_prior)
-    model = fit_model(scan, comp.points, uv, opts.max_ctrl, prior)
-    model, fair_info = fair_surface(model, opts.fair_cap * sigma)
-    tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma, 1e-4)
-    model, li_info, dense_uv = _local(model, comp, uv, seg, wear_v, tol, opts.densify,
-                                     opts.max_ctrl)
+    t_fit = time.perf_counter()
+    if opts.fit == "interpolating":
+        model = fit_model(scan, comp.points, uv, opts.max_ctrl, prior)
+        smooth, check = None, wear_v
+        tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma, 1e-4)
+    else:
+        if prior is None:
+            ref = best_fit if best_fit is not None else robust_fit(comp.points, uv)
+            prior = surface_prior(ref, n_prior)
+        base = fit_scattered(*prior, *smoothing_knots(scan, opts.max_ctrl), ridge=1e-9)
+        model, smooth, misfit = fit_smooth(comp.points, uv, base, orient)
+        sigma_hat = smooth.smoothing.sigma
+        tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma_hat, 1e-4)
+        check = (wear_v | smooth.sharp_points) & (np.abs(misfit) > tol)
+    if opts.fairing == "on" or (opts.fairing == "auto" and opts.fit == "interpolating"):
+        model, fair_info = fair_surface(model, opts.fair_cap * sigma)
+    else:
+        fair_info = {"applied": False, "faired_vertices": 0, "max_move_um": 0.0}
+    model, li_info, dense_uv = _local(model, comp, uv, seg, check, tol, opts.densify,
+                                      opts.max_ctrl)
     model.info.update(fairing=fair_info, local_interpolation=li_info)
+    t_fit = time.perf_counter() - t_fit
     n_dense = len(dense_uv)
     summary = {
         "points": len(comp.points) + n_dense,
@@ -344,6 +439,7 @@ def build_surface(
         "area_ratio": seg.area_ratio,
         "sigma_um": sigma * UM,
         "tolerance_um": tol * UM,
+        "fit": opts.fit,
         "fairing": fair_info,
         "local_interpolation": li_info,
         "segmentation": {"method": seg.method, "area_ratio": seg.area_ratio,
@@ -353,44 +449,66 @@ def build_surface(
         "control_net": list(model.shape),
         "parametrization": "nominal" if nominal_uv else "chord",
         "time_compensation_s": t_comp,
+        "time_fit_s": t_fit,
         "time_s": time.perf_counter() - t0,
     }
-    return Result(scan, probe_radius, comp, uv, dev, terms, form, seg, model, summary,
-                  dense_uv=dense_uv)
+    result = Result(scan, probe_radius, comp, uv, dev, terms, form, seg, model, summary,
+                    dense_uv=dense_uv, smooth=smooth)
+    if smooth is not None:
+        summary.update(_smoothing_summary(result, check))
+    return result
+
+
+def _smoothing_summary(result: Result, check: np.ndarray) -> dict[str, Any]:
+    """summary.json's figures of the penalized fit: the smoothing chosen, σ̂ and the band
+    (median, 95th percentile and largest half-width over the measured points, µm)."""
+    smooth = result.smooth
+    step = max(1, len(result.uv) // BAND_SAMPLE)
+    band = result.band(result.uv[::step]) * UM
+    return {
+        "sigma_hat_um": smooth.smoothing.sigma * UM,
+        "smoothing": {**smooth.smoothing.summary(UM), "net": list(smooth.coef.shape[:2]),
+                      "local_points": int(check.sum())},
+        "band_um": {"level": BAND_LEVEL, "median": float(np.median(band)),
+                    "p95": float(np.quantile(band, 0.95)), "max": float(band.max())},
+    }
 
 
 def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmentation,
-           wear_v: np.ndarray, tol: float, densify: bool, max_ctrl: int):
-    """Local interpolation targets: the wear points; densified points at the centroids and
-    edge midpoints of the wear triangles (targets: the model plus the area-weighted
-    residuals of their vertices; only where the points do not already outnumber the control
-    points four times); every other
-    point held at its current model position with a small weight, so the fit stays local."""
+           check: np.ndarray, tol: float, densify: bool, max_ctrl: int):
+    """Local interpolation targets: the ``check`` points (wear points the model must pass
+    within tolerance of); densified points at the centroids and edge midpoints of the wear
+    triangles with a check vertex (targets: the model plus the area-weighted residuals of
+    their check vertices; only where the points do not already outnumber the control points
+    four times); every other point held at its current model position with a small weight,
+    so the fit stays local."""
     faces = comp.faces
-    if not wear_v.any():
-        return model, {"iterations": 0, "max_dV_um": 0.0, "max_dw": 0.0,
-                       "max_error_um": 0.0, "within_tolerance": True}, np.zeros((0, 2))
+    if not check.any():
+        return model, {"iterations": 0, "control_net": list(model.shape), "max_dV_um": 0.0,
+                       "max_dw": 0.0, "max_error_um": 0.0, "within_tolerance": True,
+                       "weight_rejected": 0}, np.zeros((0, 2))
     current = model.points(uv)
     uv_t = uv
-    tg = np.where(wear_v[:, None], comp.points, current)
+    tg = np.where(check[:, None], comp.points, current)
     nr = comp.normals
-    w = np.where(wear_v, 1.0, 0.1)
-    check = wear_v
+    w = np.where(check, 1.0, 0.1)
+    check_t = check
     dense_uv = np.zeros((0, 2))
     if densify and len(uv) < 4 * model.control.shape[0] * model.control.shape[1]:
-        wf = faces[seg.wear]
+        wf = faces[seg.wear & check[faces].any(axis=1)]
         edges = np.unique(np.sort(np.concatenate([wf[:, [0, 1]], wf[:, [1, 2]], wf[:, [2, 0]]]),
                                   axis=1), axis=0)
         # centroids (1/3 each) and edge midpoints (1/2 each) of the wear triangles
         groups = [wf, edges]
+        resid = np.where(check[:, None], comp.points - current, 0.0)
         dense_uv = np.concatenate([uv[g].mean(axis=1) for g in groups])
-        resid = np.concatenate([(comp.points - current)[g].mean(axis=1) for g in groups])
+        shift = np.concatenate([resid[g].mean(axis=1) for g in groups])
         uv_t = np.concatenate([uv_t, dense_uv])
-        tg = np.concatenate([tg, model.points(dense_uv) + resid])
+        tg = np.concatenate([tg, model.points(dense_uv) + shift])
         nr = np.concatenate([nr] + [comp.normals[g].mean(axis=1) for g in groups])
         w = np.concatenate([w, np.full(len(dense_uv), 0.25)])
-        check = np.concatenate([check, np.zeros(len(dense_uv), dtype=bool)])
-    fit = local_interpolation(model, uv_t, tg, nr, tol, check, w, max_ctrl=max_ctrl,
+        check_t = np.concatenate([check_t, np.zeros(len(dense_uv), dtype=bool)])
+    fit = local_interpolation(model, uv_t, tg, nr, tol, check_t, w, max_ctrl=max_ctrl,
                               min_span=data_spacing(uv, faces))
     return fit.surface, fit.info, dense_uv
 
