@@ -153,6 +153,7 @@ lines. Δe = | |p| − |p′| | is the source paper's measure and depends on the
 error is the distance from each validation point to the model. Last column: the source
 paper's figures after 5000 km (area-weighted / theirs).</p>
 {_table(["", "baseline", "toothscan", "source paper 5000 km"], comparison_rows(summary))}
+{_flexibility(summary)}
 <h2>Deviation topography against {html.escape(result.deviation.reference)}</h2>
 <p>Signed normal deviation, µm (material beyond the reference &gt; 0), over face × profile;
 split into the five form terms and the residual (wear, pits, noise).</p>
@@ -171,6 +172,34 @@ split into the five form terms and the residual (wear, pits, noise).</p>
 </small></p>
 </body></html>
 """
+
+
+def flexibility_rows(summary: dict[str, Any]) -> list[list[str]]:
+    """Rows of the model-flexibility block: the smoothing chosen from the data, its effective
+    degrees of freedom, the noise σ̂ from the residuals and the uncertainty band (µm)."""
+    sm, band = summary.get("smoothing"), summary.get("band_um")
+    if sm is None or band is None:
+        return [["fit", "the source paper's near-interpolating net (no smoothing chosen)"]]
+    rows = [["fit", f"penalized B-spline, smoothing by {sm['method']}, "
+                    f"{sm['net'][0]} × {sm['net'][1]} net"],
+            ["effective degrees of freedom", f"{sm['edf']:.1f} of {sm['points']} points"],
+            ["smoothing λ along profile / face", f"{sm['lambda_u']:.3g} / {sm['lambda_v']:.3g}"],
+            ["sharp features (pits)", f"{sm['sharp_coefficients']} coefficients, "
+                                      f"κ = {sm['kappa_sharp']:.3g}"],
+            ["noise σ̂ from the residuals", f"{summary['sigma_hat_um']:.3f} µm"],
+            [f"uncertainty band ({100 * band['level']:.0f} %), median / p95 / max",
+             f"± {band['median']:.2f} / {band['p95']:.2f} / {band['max']:.2f} µm"],
+            ["points brought in by local interpolation", str(sm["local_points"])]]
+    coverage = summary["toothscan"].get("band_coverage")
+    if coverage is not None:
+        rows.append(["band covers the true flank (validation points)", f"{100 * coverage:.1f} %"])
+    return rows
+
+
+def _flexibility(summary: dict[str, Any]) -> str:
+    return ("<h3>Model flexibility and uncertainty</h3>\n<p>How far to trust the model: the "
+            "smoothing chosen from this scan and the pointwise band (deviations.csv, "
+            "<code>band_um</code>).</p>\n" + _table(["", ""], flexibility_rows(summary)))
 
 
 def _header(result: Result, built: Rebuilt | None, source: str) -> str:

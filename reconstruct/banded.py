@@ -8,9 +8,25 @@ an inverse is stored by rows: z[d, i] = (A⁻¹)[i, i + d], the same index pairs
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import LinAlgError, cholesky_banded, solve_triangular
+from threadpoolctl import ThreadpoolController
+
+
+@cache
+def _blas() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
+def single_threaded_blas():
+    """A context in which BLAS runs on one thread. The reconstruction's dense and banded
+    operations are small (bandwidths and blocks of tens to hundreds): OpenBLAS's threads cost
+    more than they bring there (LAPACK's banded Cholesky of a 48 x 48 net took 10 times
+    longer with them, and worse on a loaded machine)."""
+    return _blas().limit(limits=1, user_api="blas")
 
 
 def lower_band(m: sp.spmatrix, bandwidth: int) -> np.ndarray:

@@ -232,6 +232,20 @@ def fit_grid(
     return NurbsSurface(tu, tv, ctrl, np.ones((nu, nv)))
 
 
+def fit_tensor_grid(q: np.ndarray, u: np.ndarray, v: np.ndarray, knots_u: np.ndarray,
+                    knots_v: np.ndarray) -> NurbsSurface:
+    """Least-squares bicubic fit (weights 1) of points q (len(u), len(v), 3) on the tensor grid
+    u x v, on the given knots: separable, one direction after the other (the one-dimensional
+    systems are as small as the grid, whatever the number of measured points)."""
+    bu = BSpline.design_matrix(u, knots_u, DEGREE).toarray()
+    bv = BSpline.design_matrix(v, knots_v, DEGREE).toarray()
+    x = np.linalg.lstsq(bu, q.reshape(len(u), -1), rcond=None)[0]        # (nu, len(v) * 3)
+    x = np.swapaxes(x.reshape(-1, len(v), 3), 0, 1).reshape(len(v), -1)   # (len(v), nu * 3)
+    c = np.linalg.lstsq(bv, x, rcond=None)[0].reshape(bv.shape[1], -1, 3)  # (nv, nu, 3)
+    ctrl = np.ascontiguousarray(np.swapaxes(c, 0, 1))
+    return NurbsSurface(knots_u, knots_v, ctrl, np.ones(ctrl.shape[:2]))
+
+
 def design_matrix(uv: np.ndarray, knots_u: np.ndarray, knots_v: np.ndarray,
                   degree: int = DEGREE) -> sp.csr_matrix:
     """Tensor-product B-spline design matrix (N, nu*nv), C order over (u, v).

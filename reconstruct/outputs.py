@@ -79,13 +79,15 @@ def _write_deviations(result: Result, path: Path) -> None:
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["line", "index", "x", "y", "z", "nx", "ny", "nz", "face", "profile",
-                    "deviation_um", "form_um", "residual_um", "wear"])
+                    "deviation_um", "form_um", "residual_um", "wear", "band_um"])
+        band = result.band(result.uv)
+        band_txt = [""] * len(comp.points) if band is None else [f"{b * UM:.4f}" for b in band]
         rows = zip(line, scan.index, comp.points, comp.normals, dev.face, dev.profile, dev.d,
-                   result.form, wear_v, strict=True)
-        for ln, ix, p, n, f, pr, d, fm, wv in rows:
+                   result.form, wear_v, band_txt, strict=True)
+        for ln, ix, p, n, f, pr, d, fm, wv, bt in rows:
             w.writerow([int(ln), int(ix), *(f"{v:.6f}" for v in p), *(f"{v:.8f}" for v in n),
                         f"{f:.6f}", f"{pr:.6f}", f"{d * UM:.4f}", f"{fm * UM:.4f}",
-                        f"{(d - fm) * UM:.4f}", int(wv)])
+                        f"{(d - fm) * UM:.4f}", int(wv), bt])
 
 
 def write_step(model: NurbsSurface, path: Path) -> bool:

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from toothscan.geometry.errors import BadInput
+from toothscan.reconstruct.banded import single_threaded_blas
 from toothscan.reconstruct.deviations import (
     FORM_TERMS,
     DeviationSurface,
@@ -47,6 +48,7 @@ from toothscan.reconstruct.nurbs import (
     chord_parameters,
     fit_grid,
     fit_scattered,
+    fit_tensor_grid,
     grid_parameters,
 )
 from toothscan.reconstruct.scan import Scan
@@ -130,14 +132,18 @@ class Result:
     summary: dict[str, Any]
     validation: dict[str, Any] = field(default_factory=dict)
     dense_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    smooth: PenalizedFit | None = None
+    smooth: SmoothFit | None = None
 
     def band(self, uv: np.ndarray) -> np.ndarray | None:
-        """Half-width (mm) of the model's pointwise 95 % uncertainty band at uv (N, 2) along
-        the normal (docs/reconstruction.md §4.5); None for the interpolating fit."""
+        """Half-width (mm) of the model's pointwise 95 % uncertainty band at uv (N, 2)
+        (docs/reconstruction.md §4.5): the penalized fit's z σ̂ √(bᵀ (BᵀB + S)⁻¹ b), widened
+        by how far the local interpolation moved the model from the penalized fit there;
+        None for the interpolating fit."""
         if self.smooth is None:
             return None
-        return BAND_Z * self.smooth.standard_error(np.atleast_2d(uv))
+        uv = np.atleast_2d(uv)
+        moved = np.linalg.norm(self.model.points(uv) - self.smooth.model.points(uv), axis=1)
+        return BAND_Z * self.smooth.fit.standard_error(uv) + moved
 
 
 def nominal_normals(scan: Scan, flank: Flank | None) -> np.ndarray | None:
@@ -266,8 +272,25 @@ def parameters(scan: Scan, points: np.ndarray) -> np.ndarray:
     return np.stack([u, v[line]], axis=1)
 
 
+class Prior(NamedTuple):
+    """A surface sampled on the tensor grid ``grid`` x ``grid`` of (u, v) in [0, 1]:
+    ``points`` (n, n, 3) mm, u first."""
+
+    grid: np.ndarray
+    points: np.ndarray
+
+    def scattered(self) -> tuple[np.ndarray, np.ndarray]:
+        """The samples as uv (n², 2) and points (n², 3)."""
+        gu, gv = (a.ravel() for a in np.meshgrid(self.grid, self.grid, indexing="ij"))
+        return np.stack([gu, gv], axis=1), self.points.reshape(-1, 3)
+
+    def fit(self, knots_u: np.ndarray, knots_v: np.ndarray) -> NurbsSurface:
+        """The least-squares bicubic surface of the samples on these knots."""
+        return fit_tensor_grid(self.points, self.grid, self.grid, knots_u, knots_v)
+
+
 def nominal_parameters(dev: DeviationSurface, flank: Flank, terms: dict[str, float],
-                       n_prior: int) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+                       n_prior: int) -> tuple[np.ndarray, Prior]:
     """(u, v) from the nominal (profile, face) of each point, scaled to [0, 1] over the data,
     and the prior: nominal flank plus form terms on an n_prior x n_prior grid of (u, v)."""
     lo = np.array([dev.profile.min(), dev.face.min()])
@@ -278,17 +301,17 @@ def nominal_parameters(dev: DeviationSurface, flank: Flank, terms: dict[str, flo
     prof, face = lo[0] + gu * (hi[0] - lo[0]), lo[1] + gv * (hi[1] - lo[1])
     p, n = (np.asarray(a, float).reshape(-1, 3) for a in flank.evaluate(face, prof))
     d = form_basis(face, prof) @ np.array([terms[k] for k in FORM_TERMS])
-    return uv, (np.stack([gu, gv], axis=1), p + d[:, None] * n)
+    return uv, Prior(g, (p + d[:, None] * n).reshape(n_prior, n_prior, 3))
 
 
 def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
-              prior: tuple[np.ndarray, np.ndarray] | None = None) -> NurbsSurface:
+              prior: Prior | None = None) -> NurbsSurface:
     """The source paper's near-interpolating bicubic surface through the points
     (``Options(fit="interpolating")``).
 
     Chord-length parameters (the source paper): global interpolation on grids, least squares
-    otherwise. With a ``prior`` (uv (K, 2), points (K, 3): the nominal flank plus its fitted
-    form terms on a grid over the parameter square) the parameters are the nominal
+    otherwise. With a ``prior`` (the nominal flank plus its fitted form terms on a grid over
+    the parameter square) the parameters are the nominal
     (profile, face) of the points; the surface is the prior's fit plus a least-squares
     deviation net (about one control point per data point) whose second differences are
     penalized with a fixed weight, so that where few points were measured it follows the
@@ -301,7 +324,7 @@ def fit_model(scan: Scan, points: np.ndarray, uv: np.ndarray, max_ctrl: int,
         n = int(np.clip(np.sqrt(len(points)), 4, min(max_ctrl, NOMINAL_MAX_CTRL)))
         tu = averaged_knots(np.quantile(uv[:, 0], np.linspace(0, 1, 4 * n)), n)
         tv = averaged_knots(np.quantile(uv[:, 1], np.linspace(0, 1, 4 * n)), n)
-        base = fit_scattered(prior[0], prior[1], tu, tv, ridge=1e-9)
+        base = fit_scattered(*prior.scattered(), tu, tv, ridge=1e-9)
         delta = fit_scattered(uv, points - base.points(uv), tu, tv, ridge=PRIOR_RIDGE)
         return base.with_net(base.control + delta.control)
     if scan.is_grid:
@@ -326,12 +349,11 @@ def smoothing_knots(scan: Scan, max_ctrl: int) -> tuple[np.ndarray, np.ndarray]:
     return uniform_knots(nu), uniform_knots(nv)
 
 
-def surface_prior(surf: NurbsSurface, n_prior: int) -> tuple[np.ndarray, np.ndarray]:
-    """A surface sampled on an n_prior x n_prior grid of (u, v): (uv (K, 2), points (K, 3))."""
+def surface_prior(surf: NurbsSurface, n_prior: int) -> Prior:
+    """A surface sampled on an n_prior x n_prior grid of (u, v)."""
     g = np.linspace(0.0, 1.0, n_prior)
     gu, gv = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))
-    uv = np.stack([gu, gv], axis=1)
-    return uv, surf.points(uv)
+    return Prior(g, surf.points(np.stack([gu, gv], axis=1)).reshape(n_prior, n_prior, 3))
 
 
 class SmoothFit(NamedTuple):
@@ -381,8 +403,13 @@ def build_surface(
     opts: Options | None = None,
 ) -> Result:
     """Run docs/reconstruction.md §4.1-§4.6 and §4.8 on a scan (no validation metrics; see
-    :func:`reconstruct`)."""
-    opts = opts or Options()
+    :func:`reconstruct`). BLAS runs on one thread (``banded.single_threaded_blas``)."""
+    with single_threaded_blas():
+        return _build_surface(scan, probe_radius, flank, opts or Options())
+
+
+def _build_surface(scan: Scan, probe_radius: float, flank: Flank | None, opts: Options
+                   ) -> Result:
     if opts.parametrization not in ("auto", "chord", "nominal"):
         raise BadInput(f"parametrization {opts.parametrization!r}: use auto, chord or nominal")
     if opts.fit not in ("reml", "interpolating"):
@@ -419,11 +446,12 @@ def build_surface(
         if prior is None:
             ref = best_fit if best_fit is not None else robust_fit(comp.points, uv)
             prior = surface_prior(ref, n_prior)
-        base = fit_scattered(*prior, *smoothing_knots(scan, opts.max_ctrl), ridge=1e-9)
-        model, smooth, misfit = fit_smooth(comp.points, uv, base, orient)
-        sigma_hat = smooth.smoothing.sigma
+        base = prior.fit(*smoothing_knots(scan, opts.max_ctrl))
+        smooth = fit_smooth(comp.points, uv, base, orient)
+        model, fit = smooth.model, smooth.fit
+        sigma_hat = fit.smoothing.sigma
         tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma_hat, 1e-4)
-        check = (wear_v | smooth.sharp_points) & (np.abs(misfit) > tol)
+        check = (wear_v | fit.sharp_points) & (np.abs(smooth.misfit) > tol)
     if opts.fairing == "on" or (opts.fairing == "auto" and opts.fit == "interpolating"):
         model, fair_info = fair_surface(model, opts.fair_cap * sigma)
     else:
@@ -462,12 +490,12 @@ def build_surface(
 def _smoothing_summary(result: Result, check: np.ndarray) -> dict[str, Any]:
     """summary.json's figures of the penalized fit: the smoothing chosen, σ̂ and the band
     (median, 95th percentile and largest half-width over the measured points, µm)."""
-    smooth = result.smooth
+    fit = result.smooth.fit
     step = max(1, len(result.uv) // BAND_SAMPLE)
     band = result.band(result.uv[::step]) * UM
     return {
-        "sigma_hat_um": smooth.smoothing.sigma * UM,
-        "smoothing": {**smooth.smoothing.summary(UM), "net": list(smooth.coef.shape[:2]),
+        "sigma_hat_um": fit.smoothing.sigma * UM,
+        "smoothing": {**fit.smoothing.summary(UM), "net": list(fit.coef.shape[:2]),
                       "local_points": int(check.sum())},
         "band_um": {"level": BAND_LEVEL, "median": float(np.median(band)),
                     "p95": float(np.quantile(band, 0.95)), "max": float(band.max())},
@@ -566,7 +594,9 @@ def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray
     Δe = | |p| - |p'| | (origin dependent), the normal distance from the validation point p'
     to each model, and, when ``truth`` (signed distance to the true flank, mm) is given, the
     error of each model against the true flank at the validation feet and over a dense
-    sample of the model. Means and maxima at the validation points are taken over the
+    sample of the model, and the share of the inside validation points whose true flank
+    lies within the model's uncertainty band (``band_coverage``, the REML fit only). Means
+    and maxima at the validation points are taken over the
     points inside the measured area (:func:`measured_area_mask`); ``validation_points`` and
     ``validation_outside`` count the points used and left out. ``result.validation`` keeps
     the per-point values of every point with the ``inside`` mask.
@@ -590,7 +620,8 @@ def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray
         out[key].update(mean_de_um=m, max_de_um=x)
         m, x = _stats(ne[inside])
         out[key].update(mean_normal_um=m, max_normal_um=x)
-    result.validation = {"points": pv, "foot_model": foot, "foot_mesh": q,
+    result.validation = {"points": pv, "foot_model": foot, "uv_model": on_model.uv,
+                         "foot_mesh": q,
                          "normal_model": dist, "normal_mesh": dq, "de_model": de_t,
                          "de_mesh": de_b, "inside": inside, "beyond_mm": beyond}
     if truth is not None:
@@ -599,6 +630,11 @@ def evaluate(result: Result, val: Scan, truth: Callable[[np.ndarray], np.ndarray
             result.validation[f"true_{'mesh' if key == 'baseline' else 'model'}"] = err
             m, x = _stats(err[inside])
             out[key].update(mean_true_um=m, max_true_um=x)
+        band = result.band(on_model.uv)
+        if band is not None and inside.any():
+            result.validation["band"] = band
+            covered = np.abs(result.validation["true_model"]) <= band
+            out["toothscan"]["band_coverage"] = float(covered[inside].mean())
         f = comp.faces
         a, b, c = comp.points[f[:, 0]], comp.points[f[:, 1]], comp.points[f[:, 2]]
         mesh_samples = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
@@ -620,17 +656,18 @@ def reconstruct(
     opts: Options | None = None,
 ) -> Result:
     """The whole pipeline with its comparison table (summary: baseline and toothscan)."""
-    result = build_surface(scan, probe_radius, flank, opts)
-    toothscan = {k: result.summary[k] for k in ("points", "meshes", "area_ratio", "time_s")}
-    baseline = {"points": len(result.comp.points), "meshes": len(result.comp.faces),
-                "area_ratio": 0.0, "time_s": result.summary["time_compensation_s"]}
-    if validation is not None:
-        metrics = evaluate(result, validation, truth, flank)
-        baseline.update(metrics["baseline"])
-        toothscan.update(metrics["toothscan"])
-    else:  # no validation lines: the error columns are unknown (null in summary.json)
-        for row in (baseline, toothscan):
-            row.update(dict.fromkeys(ERROR_KEYS), validation_points=0, validation_outside=0)
+    with single_threaded_blas():
+        result = build_surface(scan, probe_radius, flank, opts)
+        toothscan = {k: result.summary[k] for k in ("points", "meshes", "area_ratio", "time_s")}
+        baseline = {"points": len(result.comp.points), "meshes": len(result.comp.faces),
+                    "area_ratio": 0.0, "time_s": result.summary["time_compensation_s"]}
+        if validation is not None:
+            metrics = evaluate(result, validation, truth, flank)
+            baseline.update(metrics["baseline"])
+            toothscan.update(metrics["toothscan"])
+        else:  # no validation lines: the error columns are unknown (null in summary.json)
+            for row in (baseline, toothscan):
+                row.update(dict.fromkeys(ERROR_KEYS), validation_points=0, validation_outside=0)
     result.summary = {"baseline": baseline, "toothscan": toothscan, **result.summary,
                       "probe_radius_mm": probe_radius}
     return result

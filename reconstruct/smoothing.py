@@ -45,7 +45,6 @@ import scipy.sparse as sp
 from scipy.interpolate import NdBSpline
 from scipy.linalg import cho_solve_banded
 from scipy.optimize import minimize, minimize_scalar
-from threadpoolctl import ThreadpoolController
 
 from toothscan.reconstruct.banded import (
     band_inverse,
@@ -55,12 +54,13 @@ from toothscan.reconstruct.banded import (
     lower_band,
     pinned,
     quadratic_forms,
+    single_threaded_blas,
 )
 from toothscan.reconstruct.nurbs import DEGREE, design_matrix
 
 NULL_DIM = 4  # penalty null space: {1, u} x {1, v}
 LOG_RANGE = 15.0  # log λ searched within ± this of the data-scaled start; log κ in [-this, 0]
-SHARP_Z = 8.0  # robust z of a net second difference that marks a sharp feature
+SHARP_Z = 6.0  # robust z of a net second difference that marks a sharp feature
 BAND_LEVEL = 0.95
 BAND_Z = 1.959963984540054  # two-sided 95 % normal quantile
 
@@ -171,11 +171,30 @@ class _Normal:
         return np.diff(self.design[:, cols].tocsr().indptr) > 0
 
 
+@cache
 def _eigenvalues(n: int) -> np.ndarray:
     d = second_differences(n).toarray()
     e = np.linalg.eigvalsh(d.T @ d)
     e[:2] = 0.0  # the null space {1, t}
+    e.flags.writeable = False
     return e
+
+
+@cache
+def _differences(shape: tuple[int, int]) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """Second differences of a net (n_out, n_in) along the outer and the inner index."""
+    n_out, n_in = shape
+    return (sp.kron(second_differences(n_out), sp.identity(n_in), format="csr"),
+            sp.kron(sp.identity(n_out), second_differences(n_in), format="csr"))
+
+
+@cache
+def _penalty_bands(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Lower bands (bandwidth 2 n_in) of D_outᵀ D_out and D_inᵀ D_in (read-only)."""
+    bands = tuple(lower_band(d.T @ d, 2 * shape[1]) for d in _differences(shape))
+    for b in bands:
+        b.flags.writeable = False
+    return bands
 
 
 class _Penalty:
@@ -187,10 +206,9 @@ class _Penalty:
     def __init__(self, shape: tuple[int, int], sharp: np.ndarray | None = None):
         n_out, n_in = shape
         bw = 2 * n_in
-        d_out = sp.kron(second_differences(n_out), sp.identity(n_in), format="csr")
-        d_in = sp.kron(sp.identity(n_out), second_differences(n_in), format="csr")
+        d_out, d_in = _differences(shape)
         self.sharp = sharp
-        self.full = [lower_band(d.T @ d, bw) for d in (d_out, d_in)]
+        self.full = _penalty_bands(shape)
         if sharp is None:
             e_out, e_in = _eigenvalues(n_out), _eigenvalues(n_in)
             self.e_out, self.e_in = e_out[:, None], e_in[None, :]
@@ -258,7 +276,7 @@ def _search_lambda(crit: _Criterion, start: np.ndarray) -> np.ndarray:
         return crit(np.clip(rho, lo, hi))
 
     res = minimize(bounded, x0, method="Nelder-Mead",
-                   options={"xatol": 0.1, "fatol": 0.01,
+                   options={"xatol": 0.2, "fatol": 0.05,
                             "initial_simplex": [x0, x0 + [1.5, 0.0], x0 + [0.0, 1.5]]})
     return np.clip(res.x, lo, hi)
 
@@ -293,11 +311,6 @@ def sharp_mask(net: np.ndarray, z: float) -> np.ndarray:
     return mask
 
 
-@cache
-def _blas() -> ThreadpoolController:
-    return ThreadpoolController()
-
-
 def penalized_fit(uv: np.ndarray, y: np.ndarray, knots_u: np.ndarray, knots_v: np.ndarray,
                   extra: np.ndarray | None = None, sharp_z: float | None = SHARP_Z
                   ) -> PenalizedFit:
@@ -305,9 +318,8 @@ def penalized_fit(uv: np.ndarray, y: np.ndarray, knots_u: np.ndarray, knots_v: n
     ``extra`` (N, k) are further right-hand sides fitted with the same smoothing (the
     components of a vector field); ``sharp_z`` None fits one smoothing everywhere.
 
-    BLAS runs single-threaded meanwhile: LAPACK's banded Cholesky works on blocks too small
-    for OpenBLAS's threads, which made it 10 times slower (worse on a loaded machine)."""
-    with _blas().limit(limits=1, user_api="blas"):
+    BLAS runs on one thread meanwhile (``banded.single_threaded_blas``)."""
+    with single_threaded_blas():
         return _penalized_fit(uv, y, knots_u, knots_v, extra, sharp_z)
 
 
