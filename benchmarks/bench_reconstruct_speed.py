@@ -1,9 +1,12 @@
 """Reconstruction speed: the whole pipeline (compensation, triangulation, normals, deviations,
-segmentation, NURBS fit, fairing, local interpolation) against the number of points.
+segmentation, the REML penalized fit, local interpolation) against the number of points, and
+the model fit alone (base surface, penalized fit with its smoothing search, local
+interpolation: ``time_fit_s``).
 
 Synthetic worn flank patch (reconstruct.synthetic), noise 0.3 µm, nominal flank known.
-Goals: paper scale 17 x 31 < 0.2 s (the source paper: 5-8 s); 10^5 points < 5 s; 10^6 points
-< 60 s and < 4 GB; near-linear growth (time / point roughly constant).
+Goals: paper scale 17 x 31: fit < 0.1 s and pipeline < 0.2 s (the source paper: 5-8 s);
+10^5 points < 5 s; 10^6 points < 60 s and < 4 GB; near-linear growth (time / point roughly
+constant). Times are the best of three runs up to 20,000 points (one run above), wall clock.
 
 Run: ``.venv/bin/python benchmarks/bench_reconstruct_speed.py [--max-points N]``; writes
 benchmarks/out/reconstruct_speed.md. Each size runs in its own process so that the peak
@@ -24,6 +27,7 @@ from _table import write_table  # noqa: E402
 
 SIZES = [(17, 31), (33, 61), (65, 153), (100, 1000), (317, 1000), (1000, 1000)]
 GOALS = {527: 0.2, 100_000: 5.0, 1_000_000: 60.0}
+FIT_GOALS = {527: 0.1}
 
 CHILD = """
 import json, resource, sys, time
@@ -35,14 +39,17 @@ flank = SyntheticFlank(form={"pressure_angle": 3e-3, "lengthwise_crowning": -4e-
                                 Patch(-0.45, 0.45, 0.35, 0.4, 0.006, edge=0.3)])
 f, p = flank.lines(n, m)
 scan = flank.scan(f, p, 1.0, sigma=3e-4, seed=1)
-best = float("inf")
+best = fit = float("inf")
 for _ in range(3 if n * m < 20000 else 1):
     t = time.perf_counter()
     result = reconstruct(scan, 1.0, flank)
     best = min(best, time.perf_counter() - t)
-print(json.dumps({"time": best, "rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-                  / 1e6, "area": result.summary["area_ratio"],
-                  "net": result.summary["local_interpolation"]["control_net"]}))
+    fit = min(fit, result.summary["time_fit_s"])
+sm = result.summary["smoothing"]
+print(json.dumps({"time": best, "fit": fit, "rss_gb": resource.getrusage(
+    resource.RUSAGE_SELF).ru_maxrss / 1e6, "area": result.summary["area_ratio"],
+    "net": result.summary["local_interpolation"]["control_net"], "smooth_net": sm["net"],
+    "edf": sm["edf"]}))
 """
 
 
@@ -59,20 +66,26 @@ def main() -> None:
                              capture_output=True, text=True)
         if out.returncode:
             error = (out.stderr.strip().splitlines() or ["killed"])[-1]
-            rows.append([f"{n} x {m}", f"{n * m:,}", "failed: " + error[:80], "", "", "",
-                         "", ""])
+            rows.append([f"{n} x {m}", f"{n * m:,}", "failed: " + error[:80]] + [""] * 8)
             print(rows[-1], flush=True)
             continue
         r = json.loads(out.stdout.strip().splitlines()[-1])
-        goal = GOALS.get(n * m)
-        ok = "" if goal is None else ("yes" if r["time"] < goal else "NO") + f" (< {goal} s)"
-        rows.append([f"{n} x {m}", f"{n * m:,}", f"{r['time']:.3f}",
+        goals = []
+        if n * m in FIT_GOALS:
+            goals.append(("yes" if r["fit"] < FIT_GOALS[n * m] else "NO")
+                         + f" (fit < {FIT_GOALS[n * m]} s)")
+        if n * m in GOALS:
+            goals.append(("yes" if r["time"] < GOALS[n * m] else "NO")
+                         + f" (< {GOALS[n * m]} s)")
+        rows.append([f"{n} x {m}", f"{n * m:,}", f"{r['time']:.3f}", f"{r['fit']:.3f}",
                      f"{1e6 * r['time'] / (n * m):.1f}", f"{r['rss_gb']:.2f}",
-                     f"{r['net'][0]} x {r['net'][1]}", f"{100 * r['area']:.1f}", ok])
+                     f"{r['smooth_net'][0]} x {r['smooth_net'][1]}",
+                     f"{r['net'][0]} x {r['net'][1]}", f"{r['edf']:.0f}",
+                     f"{100 * r['area']:.1f}", "; ".join(goals)])
         print(rows[-1], flush=True)
     write_table("reconstruct_speed", "Reconstruction speed (whole pipeline)",
-                ["lines x points", "points", "time s", "µs / point", "peak RSS GB",
-                 "control net", "wear area %", "goal met"], rows)
+                ["lines x points", "points", "time s", "fit s", "µs / point", "peak RSS GB",
+                 "smoothing net", "final net", "edf", "wear area %", "goal met"], rows)
 
 
 if __name__ == "__main__":

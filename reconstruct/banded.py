@@ -66,20 +66,24 @@ def pinned(ab: np.ndarray, index: np.ndarray) -> np.ndarray:
     return out
 
 
-def _dense(factor: np.ndarray, rows: range, cols: range) -> np.ndarray:
-    """L[rows, cols] as a dense block, from the lower band storage of L."""
-    r, c = np.ogrid[rows.start:rows.stop, cols.start:cols.stop]
-    d = r - c
-    inside = (d >= 0) & (d < factor.shape[0])
-    return np.where(inside, factor[np.clip(d, 0, factor.shape[0] - 1), c], 0.0)
+def _panel(factor: np.ndarray, i0: int, i1: int, end: int) -> np.ndarray:
+    """L[i0:end, i0:i1] as a dense block, from the lower band storage of L."""
+    bw = factor.shape[0] - 1
+    panel = np.zeros((end - i0, i1 - i0))
+    d, j = np.indices((bw + 1, i1 - i0))
+    rows = j + d
+    keep = rows < end - i0
+    panel[rows[keep], j[keep]] = factor[:, i0:i1][keep]
+    return panel
 
 
 def band_inverse(factor: np.ndarray) -> np.ndarray:
     """The band of A⁻¹ from the banded Cholesky factor L of A (A = L Lᵀ):
     z[d, i] = (A⁻¹)[i, i + d], by the block Takahashi recurrence. From Lᵀ Z = L⁻¹, for a block
-    B of rows and the bandwidth C of rows after it (L_CB its only coupling):
+    B of rows and the bandwidth C of rows after it (L_CB its only coupling), with
+    Y = L_CB L_BB⁻¹:
 
-        Z_BC = −L_BB⁻ᵀ L_CBᵀ Z_CC,   Z_BB = L_BB⁻ᵀ (L_BB⁻¹ − L_CBᵀ Z_CB),
+        Z_BC = −Yᵀ Z_CC,   Z_BB = L_BB⁻ᵀ L_BB⁻¹ + Yᵀ Z_CC Y,
 
     blocks of the bandwidth from the last rows to the first, every block dense and exact."""
     bw, p = factor.shape[0] - 1, factor.shape[1]
@@ -89,22 +93,21 @@ def band_inverse(factor: np.ndarray) -> np.ndarray:
     k = max(bw, 1)
     win = np.zeros((0, 0))  # Z[i1 : i1 + bw, i1 : i1 + bw] (fewer rows at the end)
     for i1 in range(p, 0, -k):
-        i0, ce = max(i1 - k, 0), min(i1 + bw, p)
+        i0, end = max(i1 - k, 0), min(i1 + bw, p)
         nb = i1 - i0
-        lbb = _dense(factor, range(i0, i1), range(i0, i1))
-        lcb = _dense(factor, range(i1, ce), range(i0, i1))
-        zcc = win[:ce - i1, :ce - i1]
-        zbc = -solve_triangular(lbb, lcb.T @ zcc, trans="T", lower=True)
-        linv = solve_triangular(lbb, np.eye(nb), lower=True)
-        zbb = solve_triangular(lbb, linv - lcb.T @ zbc.T, trans="T", lower=True)
+        panel = _panel(factor, i0, i1, end)
+        linv = solve_triangular(panel[:nb], np.eye(nb), lower=True, check_finite=False)
+        y = panel[nb:] @ linv
+        zcc = win[:end - i1, :end - i1]
+        zbc = -(y.T @ zcc)
+        zbb = linv.T @ linv - zbc @ y
         zbb = 0.5 * (zbb + zbb.T)
-        full = np.hstack([zbb, zbc])  # Z[B, i0 : ce]
+        full = np.hstack([zbb, zbc])  # Z[B, i0 : end]
         a, off = np.arange(nb)[:, None], np.arange(bw + 1)[None, :]
         cols = a + off
         z[:, i0:i1] = np.where(cols < full.shape[1],
                                full[a, np.minimum(cols, full.shape[1] - 1)], 0.0).T
-        n_win = min(bw, p - i0)
-        rest = n_win - nb
+        rest = min(bw, p - i0) - nb
         win = np.block([[zbb, zbc[:, :rest]], [zbc[:, :rest].T, zcc[:rest, :rest]]])
     return z
 

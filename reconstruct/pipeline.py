@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.special import ndtri
 
 from toothscan.geometry.errors import BadInput
 from toothscan.reconstruct.banded import single_threaded_blas
@@ -71,7 +72,7 @@ ERROR_KEYS = ("mean_de_um", "max_de_um", "mean_normal_um", "max_normal_um")
 MAX_TILT = 0.01  # rad: largest refinement of a nominal normal by the mesh normal
 NOMINAL_MAX_CTRL = 64  # initial net per direction of the nominal-parameter fit
 PRIOR_RIDGE = 1e-2  # smoothness of the deviation from the nominal prior (relative)
-SMOOTH_MAX_CTRL = 48  # control points per direction of the penalized (REML) fit at most
+SMOOTH_MAX_CTRL = 64  # control points per direction of the penalized (REML) fit at most
 BAND_SAMPLE = 20000  # points at most at which the summary's band figures are taken
 OUTSIDE_FRACTION = 0.01  # validation points further beyond the mesh boundary (x median edge)
 
@@ -403,13 +404,8 @@ def build_surface(
     opts: Options | None = None,
 ) -> Result:
     """Run docs/reconstruction.md §4.1-§4.6 and §4.8 on a scan (no validation metrics; see
-    :func:`reconstruct`). BLAS runs on one thread (``banded.single_threaded_blas``)."""
-    with single_threaded_blas():
-        return _build_surface(scan, probe_radius, flank, opts or Options())
-
-
-def _build_surface(scan: Scan, probe_radius: float, flank: Flank | None, opts: Options
-                   ) -> Result:
+    :func:`reconstruct`)."""
+    opts = opts or Options()
     if opts.parametrization not in ("auto", "chord", "nominal"):
         raise BadInput(f"parametrization {opts.parametrization!r}: use auto, chord or nominal")
     if opts.fit not in ("reml", "interpolating"):
@@ -446,12 +442,14 @@ def _build_surface(scan: Scan, probe_radius: float, flank: Flank | None, opts: O
         if prior is None:
             ref = best_fit if best_fit is not None else robust_fit(comp.points, uv)
             prior = surface_prior(ref, n_prior)
-        base = prior.fit(*smoothing_knots(scan, opts.max_ctrl))
-        smooth = fit_smooth(comp.points, uv, base, orient)
+        with single_threaded_blas():
+            base = prior.fit(*smoothing_knots(scan, opts.max_ctrl))
+            smooth = fit_smooth(comp.points, uv, base, orient)
         model, fit = smooth.model, smooth.fit
         sigma_hat = fit.smoothing.sigma
         tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma_hat, 1e-4)
-        check = (wear_v | fit.sharp_points) & (np.abs(smooth.misfit) > tol)
+        check = (wear_v | fit.sharp_points) & (np.abs(smooth.misfit) > max(
+            tol, significant_misfit(len(uv)) * sigma_hat))
     if opts.fairing == "on" or (opts.fairing == "auto" and opts.fit == "interpolating"):
         model, fair_info = fair_surface(model, opts.fair_cap * sigma)
     else:
@@ -485,6 +483,13 @@ def _build_surface(scan: Scan, probe_radius: float, flank: Flank | None, opts: O
     if smooth is not None:
         summary.update(_smoothing_summary(result, check))
     return result
+
+
+def significant_misfit(n: int, level: float = 0.05) -> float:
+    """The misfit, in σ̂, that noise alone exceeds at any of n points with probability
+    ``level`` (two-sided, Bonferroni): 3.9 for 527 points, 5.5 for 10^6. Only misfits beyond
+    it (and the tolerance) are left to the local interpolation; below it they are noise."""
+    return float(-ndtri(0.5 * level / max(n, 1)))
 
 
 def _smoothing_summary(result: Result, check: np.ndarray) -> dict[str, Any]:
@@ -656,18 +661,17 @@ def reconstruct(
     opts: Options | None = None,
 ) -> Result:
     """The whole pipeline with its comparison table (summary: baseline and toothscan)."""
-    with single_threaded_blas():
-        result = build_surface(scan, probe_radius, flank, opts)
-        toothscan = {k: result.summary[k] for k in ("points", "meshes", "area_ratio", "time_s")}
-        baseline = {"points": len(result.comp.points), "meshes": len(result.comp.faces),
-                    "area_ratio": 0.0, "time_s": result.summary["time_compensation_s"]}
-        if validation is not None:
-            metrics = evaluate(result, validation, truth, flank)
-            baseline.update(metrics["baseline"])
-            toothscan.update(metrics["toothscan"])
-        else:  # no validation lines: the error columns are unknown (null in summary.json)
-            for row in (baseline, toothscan):
-                row.update(dict.fromkeys(ERROR_KEYS), validation_points=0, validation_outside=0)
+    result = build_surface(scan, probe_radius, flank, opts)
+    toothscan = {k: result.summary[k] for k in ("points", "meshes", "area_ratio", "time_s")}
+    baseline = {"points": len(result.comp.points), "meshes": len(result.comp.faces),
+                "area_ratio": 0.0, "time_s": result.summary["time_compensation_s"]}
+    if validation is not None:
+        metrics = evaluate(result, validation, truth, flank)
+        baseline.update(metrics["baseline"])
+        toothscan.update(metrics["toothscan"])
+    else:  # no validation lines: the error columns are unknown (null in summary.json)
+        for row in (baseline, toothscan):
+            row.update(dict.fromkeys(ERROR_KEYS), validation_points=0, validation_outside=0)
     result.summary = {"baseline": baseline, "toothscan": toothscan, **result.summary,
                       "probe_radius_mm": probe_radius}
     return result

@@ -44,7 +44,6 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.interpolate import NdBSpline
 from scipy.linalg import cho_solve_banded
-from scipy.optimize import minimize, minimize_scalar
 
 from toothscan.reconstruct.banded import (
     band_inverse,
@@ -60,7 +59,8 @@ from toothscan.reconstruct.nurbs import DEGREE, design_matrix
 
 NULL_DIM = 4  # penalty null space: {1, u} x {1, v}
 LOG_RANGE = 15.0  # log λ searched within ± this of the data-scaled start; log κ in [-this, 0]
-SHARP_Z = 6.0  # robust z of a net second difference that marks a sharp feature
+SHARP_Z = 7.0  # robust z of a net second difference that marks a sharp feature
+TRACE_PROBES = 32  # Rademacher probes of the tr(H²) estimate in σ̂
 BAND_LEVEL = 0.95
 BAND_Z = 1.959963984540054  # two-sided 95 % normal quantile
 
@@ -79,8 +79,10 @@ def second_differences(n: int) -> sp.csr_matrix:
 @dataclass(frozen=True)
 class Smoothing:
     """The chosen smoothing: λ along u and along v (value² per coefficient²), κ the factor of
-    the sharp features' smoothing (1 without), ``sharp`` coefficients in them, edf, σ̂ (value
-    units), n points, p coefficients, and the REML evaluations of the search."""
+    the sharp features' smoothing (1 without), ``sharp`` coefficients in them, edf = tr(H),
+    the noise σ̂ (value units; RSS / (n − tr(2H − H²))), the posterior scale of the band
+    (RSS / (n − edf), the REML estimate), n points, p coefficients, and the REML evaluations
+    of the search."""
 
     lam_u: float
     lam_v: float
@@ -88,6 +90,7 @@ class Smoothing:
     sharp: int
     edf: float
     sigma: float
+    scale: float
     n: int
     p: int
     evaluations: int
@@ -97,7 +100,8 @@ class Smoothing:
         return {"method": "REML", "lambda_u": self.lam_u, "lambda_v": self.lam_v,
                 "kappa_sharp": self.kappa, "sharp_coefficients": self.sharp,
                 "edf": self.edf, "coefficients": self.p, "points": self.n,
-                "sigma_hat_um": self.sigma * unit, "evaluations": self.evaluations}
+                "sigma_hat_um": self.sigma * unit, "scale_um": self.scale * unit,
+                "evaluations": self.evaluations}
 
 
 @dataclass(frozen=True)
@@ -126,7 +130,7 @@ class PenalizedFit:
         for lo in range(0, len(uv), chunk):
             b = _design(uv[lo:lo + chunk], self.knots_u, self.knots_v, self.transposed)
             out[lo:lo + chunk] = quadratic_forms(b, self.inverse_band)
-        return self.smoothing.sigma * np.sqrt(np.maximum(out, 0.0))
+        return self.smoothing.scale * np.sqrt(np.maximum(out, 0.0))
 
 
 def _design(uv: np.ndarray, knots_u: np.ndarray, knots_v: np.ndarray,
@@ -142,6 +146,7 @@ class _Normal:
     BᵀY (p, k), yᵀy of the first column, n points, the net (n_out, n_in), bandwidth."""
 
     design: sp.csr_matrix
+    m: sp.csr_matrix
     mb: np.ndarray
     rhs: np.ndarray
     yy: float
@@ -153,7 +158,8 @@ class _Normal:
     def build(cls, b: sp.csr_matrix, values: np.ndarray, shape: tuple[int, int]) -> _Normal:
         bw = DEGREE * shape[1] + DEGREE
         bt = b.T.tocsr()
-        return cls(b, lower_band(bt @ b, bw), np.asarray(bt @ values),
+        m = (bt @ b).tocsr()
+        return cls(b, m, lower_band(m, bw), np.asarray(bt @ values),
                    float(values[:, 0] @ values[:, 0]), b.shape[0], shape, bw)
 
     def without(self, rows: np.ndarray, values: np.ndarray) -> _Normal:
@@ -161,9 +167,10 @@ class _Normal:
         br = self.design[rows]
         brt = br.T.tocsr()
         vr = values[rows]
-        return _Normal(self.design, self.mb - lower_band(brt @ br, self.bw),
-                       self.rhs - np.asarray(brt @ vr), self.yy - float(vr[:, 0] @ vr[:, 0]),
-                       self.n - int(rows.sum()), self.shape, self.bw)
+        m = (self.m - brt @ br).tocsr()
+        return _Normal(self.design, m, lower_band(m, self.bw), self.rhs - np.asarray(brt @ vr),
+                       self.yy - float(vr[:, 0] @ vr[:, 0]), self.n - int(rows.sum()),
+                       self.shape, self.bw)
 
     def touching(self, mask: np.ndarray) -> np.ndarray:
         """Points (N,) bool whose basis includes a coefficient of ``mask`` (storage order)."""
@@ -266,33 +273,84 @@ class _Criterion:
 
 
 def _search_lambda(crit: _Criterion, start: np.ndarray) -> np.ndarray:
-    """log λ minimizing V within ± LOG_RANGE of ``start``: a coarse scan along the diagonal
-    (both λ scaled together), then Nelder-Mead in the plane."""
+    """log λ minimizing V within ± LOG_RANGE of ``start``: the diagonal (both λ scaled
+    together) walked in steps of 3 from ``start`` while V falls, then Newton steps on a
+    quadratic model of V fitted to six points around the best (spacing 1, then 0.3)."""
     lo, hi = start - LOG_RANGE, start + LOG_RANGE
-    shifts = np.arange(-LOG_RANGE, LOG_RANGE + 1e-9, 3.0)
-    x0 = start + shifts[int(np.argmin([crit(start + s) for s in shifts]))]
 
-    def bounded(rho: np.ndarray) -> float:
+    def v(rho: np.ndarray) -> float:
         return crit(np.clip(rho, lo, hi))
 
-    res = minimize(bounded, x0, method="Nelder-Mead",
-                   options={"xatol": 0.2, "fatol": 0.05,
-                            "initial_simplex": [x0, x0 + [1.5, 0.0], x0 + [0.0, 1.5]]})
-    return np.clip(res.x, lo, hi)
+    best, f_best = start, v(start)
+    for sign in (1.0, -1.0):
+        x = best + sign * 3.0
+        while np.all(np.abs(x - start) <= LOG_RANGE) and (fx := v(x)) < f_best:
+            best, f_best = x, fx
+            x = x + sign * 3.0
+    for h in (1.0, 0.3):
+        best, f_best = _newton_step(v, best, f_best, h)
+    return np.clip(best, lo, hi)
+
+
+def _newton_step(v, x0: np.ndarray, f0: float, h: float) -> tuple[np.ndarray, float]:
+    """One Newton step on the quadratic through V at x0, x0 ± h e_k and x0 + h (e_1 + e_2),
+    at most 3 h long (down the gradient where the model is not convex); the better of x0 and
+    the step's end."""
+    e1, e2 = np.array([h, 0.0]), np.array([0.0, h])
+    f = {k: v(x0 + d) for k, d in (("+1", e1), ("-1", -e1), ("+2", e2), ("-2", -e2),
+                                   ("12", e1 + e2))}
+    g = np.array([f["+1"] - f["-1"], f["+2"] - f["-2"]]) / (2 * h)
+    h11 = (f["+1"] - 2 * f0 + f["-1"]) / h**2
+    h22 = (f["+2"] - 2 * f0 + f["-2"]) / h**2
+    h12 = (f["12"] - f["+1"] - f["+2"] + f0) / h**2
+    hess = np.array([[h11, h12], [h12, h22]])
+    if np.all(np.isfinite(hess)) and h11 > 0 and np.linalg.det(hess) > 0:
+        step = -np.linalg.solve(hess, g)
+    else:
+        step = -g / max(float(np.linalg.norm(g)), 1e-300) * h
+    norm = float(np.linalg.norm(step))
+    if not np.isfinite(norm):
+        return x0, f0
+    step *= min(1.0, 3 * h / max(norm, 1e-300))
+    candidates = [(f0, x0), (v(x0 + step), x0 + step)] + [
+        (val, x0 + d) for val, d in ((f["+1"], e1), (f["-1"], -e1), (f["+2"], e2),
+                                      (f["-2"], -e2), (f["12"], e1 + e2))]
+    f_new, x_new = min(candidates, key=lambda c: c[0])
+    return x_new, f_new
+
+
+def _line_search(f, x0: float, lo: float, hi: float, step: float = 1.5) -> float:
+    """x in [lo, hi] minimizing f(x): walk from x0 in steps of ``step`` down the slope, then
+    the vertex of the parabola through the best point and its two neighbours."""
+    x0 = float(np.clip(x0, lo, hi))
+    pts = {x0: f(x0)}
+
+    def at(x: float) -> float:
+        x = float(np.clip(x, lo, hi))
+        if x not in pts:
+            pts[x] = f(x)
+        return pts[x]
+
+    sign = 1.0 if at(x0 + step) < pts[x0] else -1.0
+    best = x0
+    while lo < best + sign * step < hi and at(best + sign * step) < pts[best]:
+        best += sign * step
+    left, right = at(best - step), at(best + step)
+    curv = left - 2 * pts[best] + right
+    if curv > 0:
+        vertex = best + 0.5 * step * (left - right) / curv
+        at(vertex)
+    return min(pts, key=pts.get)
 
 
 def _search_scale(crit: _Criterion, rho: np.ndarray) -> np.ndarray:
     """``rho`` shifted along the diagonal (the ratio λ_out / λ_in kept) to minimize V."""
-    res = minimize_scalar(lambda t: crit(rho + t), bounds=(-LOG_RANGE, LOG_RANGE),
-                          method="bounded", options={"xatol": 0.1})
-    return rho + float(res.x)
+    return rho + _line_search(lambda t: crit(rho + t), 0.0, -LOG_RANGE, LOG_RANGE)
 
 
 def _search_kappa(crit: _Criterion, rho: np.ndarray) -> float:
     """log κ in [-LOG_RANGE, 0] minimizing V at log λ = ``rho``."""
-    res = minimize_scalar(lambda t: crit(np.r_[rho, t]), bounds=(-LOG_RANGE, 0.0),
-                          method="bounded", options={"xatol": 0.1})
-    return float(res.x)
+    return _line_search(lambda t: crit(np.r_[rho, t]), -3.0, -LOG_RANGE, 0.0)
 
 
 def sharp_mask(net: np.ndarray, z: float) -> np.ndarray:
@@ -353,6 +411,15 @@ def _solve(eq: _Normal, pen: _Penalty, theta: np.ndarray) -> np.ndarray:
     return cho_solve_banded((cb, True), eq.rhs, check_finite=False)
 
 
+def _trace_h2(m: sp.csr_matrix, factor: np.ndarray, probes: int = TRACE_PROBES) -> float:
+    """tr(H²) = tr((A⁻¹M)²) by Hutchinson's estimator E[zᵀ A⁻¹M A⁻¹M z] over ``probes``
+    Rademacher vectors of a fixed seed (the same scan gives the same figure): two banded
+    solves and two products per probe, where the exact trace needs A⁻¹ dense."""
+    z = np.random.default_rng(0).choice([-1.0, 1.0], size=(m.shape[0], probes))
+    uv = cho_solve_banded((factor, True), np.hstack([z, m @ z]), check_finite=False)
+    return float(np.mean(np.sum(uv[:, :probes] * (m @ uv[:, probes:]), axis=0)))
+
+
 def _finish(eq: _Normal, pen: _Penalty, theta: np.ndarray, values: np.ndarray,
             knots: tuple[np.ndarray, np.ndarray], transposed: bool, evaluations: int,
             sharp: np.ndarray) -> PenalizedFit:
@@ -362,12 +429,15 @@ def _finish(eq: _Normal, pen: _Penalty, theta: np.ndarray, values: np.ndarray,
     z = band_inverse(cb)
     edf = band_trace(z, eq.mb)
     resid = values[:, 0] - eq.design @ coef[:, 0]
-    sigma = float(np.sqrt(resid @ resid / max(eq.n - edf, 1.0)))
+    rss = float(resid @ resid)
+    scale = float(np.sqrt(rss / max(eq.n - edf, 1.0)))
+    dof = eq.n - 2.0 * edf + _trace_h2(eq.m, cb)
+    sigma = float(np.sqrt(rss / max(dof, 1.0)))
     lam = np.exp(theta[:2])
     lam_u, lam_v = (lam[1], lam[0]) if transposed else (lam[0], lam[1])
     kappa = float(np.exp(theta[2])) if len(theta) > 2 else 1.0
     n_sharp = 0 if pen.sharp is None else int(pen.sharp.sum())
-    smoothing = Smoothing(float(lam_u), float(lam_v), kappa, n_sharp, edf, sigma, eq.n,
+    smoothing = Smoothing(float(lam_u), float(lam_v), kappa, n_sharp, edf, sigma, scale, eq.n,
                           eq.mb.shape[1], evaluations)
     net = coef.reshape(*eq.shape, -1)
     if transposed:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from tests.reconstruct.test_pipeline import _scans
 from toothscan.reconstruct.pipeline import Options, reconstruct
-from toothscan.report import write_report
+from toothscan.report import flexibility_rows, write_report
 
 
 def test_report_of_a_points_csv_links_every_file(worn, tmp_path):
@@ -23,3 +23,17 @@ def test_report_of_a_points_csv_links_every_file(worn, tmp_path):
     assert "Digital real tooth surface — scan.csv" in page
     assert "<h2>Run</h2>" not in page  # no stored run behind a CSV
     assert f"{100 * res.segmentation.area_ratio:.1f} %" in page
+
+
+def test_report_shows_the_chosen_flexibility_and_the_band(worn, tmp_path):
+    build, val = _scans(worn)
+    res = reconstruct(build, 1.0, worn, val, worn.true_distance, Options())
+    page = write_report(res, tmp_path, source="scan.csv")["report"].read_text()
+    s = res.summary
+    assert "Model flexibility and uncertainty" in page
+    assert f"{s['smoothing']['edf']:.1f} of {s['smoothing']['points']} points" in page
+    assert f"{s['sigma_hat_um']:.3f} µm" in page
+    assert f"± {s['band_um']['median']:.2f}" in page
+    assert f"{100 * s['toothscan']['band_coverage']:.1f} %" in page
+    interp = reconstruct(build, 1.0, worn, val, worn.true_distance, Options(fit="interpolating"))
+    assert flexibility_rows(interp.summary)[0][1].startswith("the source paper's")

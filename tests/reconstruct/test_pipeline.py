@@ -14,7 +14,7 @@ from toothscan.reconstruct.deviations import FORM_TERMS, split_form
 from toothscan.reconstruct.outputs import write_outputs
 from toothscan.reconstruct.pipeline import Options, build_surface, compensate, evaluate, reconstruct
 from toothscan.reconstruct.scan import Scan
-from toothscan.reconstruct.synthetic import SyntheticFlank
+from toothscan.reconstruct.synthetic import Patch, SyntheticFlank
 
 
 def _scans(flank, sigma=3e-4, seed=1, radius=1.0, normals=True):
@@ -64,19 +64,73 @@ def test_form_terms_are_recovered():
     assert np.allclose(fitted, res.form)
 
 
-def test_toothscan_beats_baseline_and_meets_tolerance(worn):
+@pytest.mark.parametrize("fit", ["reml", "interpolating"])
+def test_toothscan_beats_baseline_and_meets_tolerance(worn, fit):
     build, val = _scans(worn)
-    res = reconstruct(build, 1.0, worn, val, worn.true_distance)
+    res = reconstruct(build, 1.0, worn, val, worn.true_distance, Options(fit=fit))
     s = res.summary
     for key in ("mean_normal_um", "max_normal_um", "mean_true_um", "max_true_um"):
         assert s["toothscan"][key] < s["baseline"][key]
     assert s["toothscan"]["mean_normal_um"] < 0.7 and s["toothscan"]["max_normal_um"] < 2.5
     assert s["local_interpolation"]["within_tolerance"]
-    # every wear point lies within tolerance of the model (closest-point distance)
+    # every wear point lies within tolerance of the model (closest-point distance): the
+    # interpolating fit brings them all in; the REML fit those it misses by more
     wear = res.segmentation.wear_vertices(res.comp.faces, len(res.comp.points))
     _, _, _, dist = res.model.closest(res.comp.points[wear], res.uv[wear])
     assert np.abs(dist).max() <= s["tolerance_um"] * 1e-3 * 1.01
-    assert s["toothscan"]["points"] > s["baseline"]["points"]
+    if fit == "interpolating":  # the source paper's densified wear regions
+        assert s["toothscan"]["points"] > s["baseline"]["points"]
+        assert s["fairing"]["applied"] and "smoothing" not in s and res.band(res.uv) is None
+    else:
+        assert not s["fairing"]["applied"]
+
+
+def test_reml_fit_averages_the_noise():
+    """On a flank whose wear the lines sample well, the REML fit is closer to the true flank
+    than the near-interpolating one, chooses far fewer degrees of freedom than points,
+    estimates the noise and gives a band that covers the true flank at the validation
+    points."""
+    flank = SyntheticFlank(form={"pressure_angle": 3e-3, "lengthwise_crowning": -4e-3},
+                           patches=[Patch(0.35, -0.4, 0.5, 0.6, 0.008, edge=1.0),
+                                    Patch(-0.45, 0.45, 0.45, 0.6, 0.006, edge=1.0)])
+    sigma = 3e-4
+    build, val = _scans(flank, sigma=sigma)
+    res = {fit: reconstruct(build, 1.0, flank, val, flank.true_distance, Options(fit=fit))
+           for fit in ("reml", "interpolating")}
+    errors = {fit: r.summary["toothscan"]["mean_true_um"] for fit, r in res.items()}
+    assert errors["reml"] < 0.85 * errors["interpolating"]
+    s = res["reml"].summary
+    sm = s["smoothing"]
+    assert 20 < sm["edf"] < 0.5 * sm["points"] and sm["lambda_u"] > 0 and sm["lambda_v"] > 0
+    assert s["sigma_hat_um"] == pytest.approx(sigma * 1e3, rel=0.15)
+    assert 0.9 <= s["toothscan"]["band_coverage"] <= 1.0
+    band = s["band_um"]
+    assert 0 < band["median"] <= band["p95"] <= band["max"] < 3.0
+
+
+def test_local_interpolation_keeps_a_sharp_pit():
+    """A 15 µm pit about two lines wide: the REML fit gives it its own smoothing and the
+    model keeps its depth at the measured points; the band widens over it."""
+    pit = Patch(0.1, 0.1, 0.13, 0.2, 0.015, edge=1.0)
+    flank = SyntheticFlank(form={"pressure_angle": 3e-3}, patches=[pit])
+    build, _ = _scans(flank)
+    res = build_surface(build, 1.0, flank)
+    sm = res.summary["smoothing"]
+    assert sm["sharp_coefficients"] > 0 and sm["kappa_sharp"] < 1.0
+    model = res.model.points(res.uv)
+    deep = flank.wear_depth(res.deviation.face, res.deviation.profile) > 5e-3
+    assert deep.sum() >= 3
+    assert np.abs(flank.true_distance(model[deep])).max() < 1.5e-3
+    band = res.band(res.uv)
+    assert band[deep].mean() > 1.5 * np.median(band)
+
+
+def test_bad_fit_options_are_refused(worn):
+    build, _ = _scans(worn)
+    with pytest.raises(BadInput, match="fit 'spline'"):
+        build_surface(build, 1.0, worn, Options(fit="spline"))
+    with pytest.raises(BadInput, match="fairing 'yes'"):
+        build_surface(build, 1.0, worn, Options(fairing="yes"))
 
 
 def test_validation_points_outside_the_measured_area_are_left_out(worn):
@@ -143,6 +197,11 @@ def test_outputs(worn, tmp_path):
     assert ("step" in files) == summary["step"].startswith("written")
     lines = (tmp_path / "deviations.csv").read_text().splitlines()
     assert len(lines) == len(build.centres) + 1 and lines[0].startswith("line,index,x,y,z")
+    assert lines[0].endswith(",band_um")
+    band = np.array([float(line.rsplit(",", 1)[1]) for line in lines[1:]])
+    assert np.allclose(band, res.band(res.uv) * 1e3, atol=1e-4) and (band > 0).all()
+    for key in ("sigma_hat_um", "smoothing", "band_um"):
+        assert key in summary
 
 
 @pytest.mark.parametrize("with_flank", [True, False])

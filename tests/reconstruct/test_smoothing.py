@@ -90,11 +90,15 @@ def test_edf_and_standard_errors_match_dense_algebra():
     theta = np.log([sm.lam_u, sm.lam_v])
     a_inv = np.linalg.inv(b.T @ b + dense_penalty((12, 9), theta))
     assert sm.edf == pytest.approx(np.trace(a_inv @ b.T @ b), rel=1e-9)
-    resid = y - b @ a_inv @ b.T @ y
-    assert sm.sigma == pytest.approx(np.sqrt(resid @ resid / (len(y) - sm.edf)), rel=1e-9)
+    hat = b @ a_inv @ b.T
+    resid = y - hat @ y
+    assert sm.scale == pytest.approx(np.sqrt(resid @ resid / (len(y) - sm.edf)), rel=1e-9)
+    # the noise: residual degrees of freedom n - tr(2H - H²), tr(H²) estimated (Hutchinson)
+    dof = len(y) - 2 * np.trace(hat) + np.sum(hat * hat)
+    assert sm.sigma == pytest.approx(np.sqrt(resid @ resid / dof), rel=0.02)
     q = np.random.default_rng(3).uniform(0, 1, (20, 2))
     bq = design_matrix(q, tu, tv).toarray()
-    se = sm.sigma * np.sqrt(np.einsum("ki,ij,kj->k", bq, a_inv, bq))
+    se = sm.scale * np.sqrt(np.einsum("ki,ij,kj->k", bq, a_inv, bq))
     assert np.allclose(fit.standard_error(q), se, rtol=1e-8)
     assert np.allclose(fit.values(uv), b @ a_inv @ b.T @ y, atol=1e-12)
 
@@ -114,7 +118,7 @@ def test_reml_finds_the_minimum():
 
 @pytest.mark.parametrize("sigma", [1e-4, 3e-4, 1e-3])
 def test_noise_and_band_are_recovered(sigma):
-    """σ̂ within 10 % of the noise; the 95 % band covers the truth at 88-99 % of the surface
+    """σ̂ within 8 % of the noise; the 95 % band covers the truth at 88-99 % of the surface
     (three scans)."""
     tu, tv = uniform_knots(34), uniform_knots(28)
     g = np.random.default_rng(9).uniform(0.02, 0.98, (4000, 2))
@@ -124,7 +128,7 @@ def test_noise_and_band_are_recovered(sigma):
         rng = np.random.default_rng(100 + seed)
         y = field(uv[:, 0], uv[:, 1]) + rng.normal(0, sigma, len(uv))
         fit = penalized_fit(uv, y, tu, tv)
-        assert fit.smoothing.sigma == pytest.approx(sigma, rel=0.10)
+        assert fit.smoothing.sigma == pytest.approx(sigma, rel=0.08)
         assert 10 < fit.smoothing.edf < len(uv) / 2
         err = np.abs(fit.values(g) - field(g[:, 0], g[:, 1]))
         covered.append(np.mean(err <= 1.96 * fit.standard_error(g)))
