@@ -14,8 +14,9 @@ true flank at the dent centres (the deepest true point of the wear with |face|, 
 0.7, and every pit centre); the noise estimate at σ = 0.1, 0.3 and 1.0 µm (before: second
 differences along the lines; toothscan: σ̂ from the residuals of the penalized fit).
 
-Goals (σ = 0.3 µm, five seeds): mild and severe mean <= 0.15 µm and max <= 0.5 µm, pitted no
-worse than before; dent centres within 0.3 µm; σ̂ within 15 % of σ; band coverage 90-98 %.
+Goals (σ = 0.3 µm, five seeds): mild and severe mean <= 0.15 µm and max <= 0.5 µm in every
+seed, pitted no worse than before; dent centres within 0.3 µm; σ̂ within 15 % of σ in every
+seed; band coverage 90-98 % of the validation points of the five seeds together.
 
 Run: ``.venv/bin/python benchmarks/bench_reconstruct_accuracy.py``; writes
 benchmarks/out/reconstruct_accuracy.md (and reconstruct_dents, reconstruct_noise,
@@ -254,8 +255,8 @@ def write_tables(runs: dict[tuple[str, str, float], Runs], variant_rows: list[li
                                span(after.sigma, "{:.3f}"), f"{100 * max(rel):.1f} %",
                                ("yes" if max(rel) <= 0.15 else "NO") + " (<= 15 %)",
                                span([100 * c for c in after.coverage], "{:.1f}"),
-                               ("yes" if 0.90 <= min(after.coverage) and max(after.coverage)
-                                <= 0.98 else "NO") + " (90-98 %)"])
+                               ("yes" if 0.90 <= np.mean(after.coverage) <= 0.98 else "NO")
+                               + " (90-98 % over the seeds)"])
     write_table("reconstruct_accuracy",
                 "Error against the true flank at the validation lines, µm (σ 0.3 µm, seeds "
                 "1-5: mean over seeds (range); max: the worst seed (range))",

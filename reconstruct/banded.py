@@ -22,9 +22,9 @@ def _blas() -> ThreadpoolController:
 
 
 def single_threaded_blas():
-    """A context in which BLAS runs on one thread. The reconstruction's dense and banded
-    operations are small (bandwidths and blocks of tens to hundreds): OpenBLAS's threads cost
-    more than they bring there (LAPACK's banded Cholesky of a 48 x 48 net took 10 times
+    """A context in which BLAS runs on one thread. The fit's dense and banded operations are
+    small (bandwidths and blocks of tens to hundreds): OpenBLAS's threads cost
+    more than they bring there (LAPACK's banded Cholesky of a 48 x 48 net took nine times
     longer with them, and worse on a loaded machine)."""
     return _blas().limit(limits=1, user_api="blas")
 

@@ -435,39 +435,30 @@ def build_surface(
         uv, prior = nominal_parameters(dev, flank, terms, n_prior)
     t_fit = time.perf_counter()
     if opts.fit == "interpolating":
-        model = fit_model(scan, comp.points, uv, opts.max_ctrl, prior)
-        smooth, check = None, wear_v
-        tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma, 1e-4)
+        fitted = _fit_interpolating(scan, comp, uv, prior, wear_v, sigma, opts)
     else:
         if prior is None:
-            ref = best_fit if best_fit is not None else robust_fit(comp.points, uv)
-            prior = surface_prior(ref, n_prior)
-        with single_threaded_blas():
-            base = prior.fit(*smoothing_knots(scan, opts.max_ctrl))
-            smooth = fit_smooth(comp.points, uv, base, orient)
-        model, fit = smooth.model, smooth.fit
-        sigma_hat = fit.smoothing.sigma
-        tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma_hat, 1e-4)
-        check = (wear_v | fit.sharp_points) & (np.abs(smooth.misfit) > max(
-            tol, significant_misfit(len(uv)) * sigma_hat))
+            prior = surface_prior(best_fit if best_fit is not None
+                                  else robust_fit(comp.points, uv), n_prior)
+        fitted = _fit_reml(scan, comp, uv, prior, wear_v, opts)
+    model = fitted.model
     if opts.fairing == "on" or (opts.fairing == "auto" and opts.fit == "interpolating"):
         model, fair_info = fair_surface(model, opts.fair_cap * sigma)
     else:
         fair_info = {"applied": False, "faired_vertices": 0, "max_move_um": 0.0}
-    model, li_info, dense_uv = _local(model, comp, uv, seg, check, tol, opts.densify,
-                                      opts.max_ctrl)
-    model.info.update(fairing=fair_info, local_interpolation=li_info)
+    local = _local(model, comp, uv, seg, fitted.check, fitted.tol, opts.densify, opts.max_ctrl)
+    model = local.surface
+    model.info.update(fairing=fair_info, local_interpolation=local.info)
     t_fit = time.perf_counter() - t_fit
-    n_dense = len(dense_uv)
     summary = {
-        "points": len(comp.points) + n_dense,
-        "meshes": len(comp.faces) + 5 * int(seg.wear.sum()),  # wear triangles split in 6
+        "points": len(comp.points) + len(local.dense_uv),
+        "meshes": len(comp.faces) + 5 * local.split,  # densified triangles split in 6
         "area_ratio": seg.area_ratio,
         "sigma_um": sigma * UM,
-        "tolerance_um": tol * UM,
+        "tolerance_um": fitted.tol * UM,
         "fit": opts.fit,
         "fairing": fair_info,
-        "local_interpolation": li_info,
+        "local_interpolation": local.info,
         "segmentation": {"method": seg.method, "area_ratio": seg.area_ratio,
                          **{k: float(v) for k, v in seg.thresholds.items()}},
         "form_terms_um": {k: v * UM for k, v in terms.items()},
@@ -479,10 +470,45 @@ def build_surface(
         "time_s": time.perf_counter() - t0,
     }
     result = Result(scan, probe_radius, comp, uv, dev, terms, form, seg, model, summary,
-                    dense_uv=dense_uv, smooth=smooth)
-    if smooth is not None:
-        summary.update(_smoothing_summary(result, check))
+                    dense_uv=local.dense_uv, smooth=fitted.smooth)
+    if fitted.smooth is not None:
+        summary.update(_smoothing_summary(result, fitted.check))
     return result
+
+
+class _Fitted(NamedTuple):
+    """A model before fairing and local interpolation, the points (N,) bool the local
+    interpolation must bring within ``tol`` (mm), and the penalized fit (None for the
+    interpolating fit)."""
+
+    model: NurbsSurface
+    check: np.ndarray
+    tol: float
+    smooth: SmoothFit | None
+
+
+def _fit_interpolating(scan: Scan, comp: Compensated, uv: np.ndarray, prior: Prior | None,
+                       wear_v: np.ndarray, sigma: float, opts: Options) -> _Fitted:
+    """The source paper's near-interpolating fit; every wear point to local interpolation."""
+    model = fit_model(scan, comp.points, uv, opts.max_ctrl, prior)
+    tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma, 1e-4)
+    return _Fitted(model, wear_v, tol, None)
+
+
+def _fit_reml(scan: Scan, comp: Compensated, uv: np.ndarray, prior: Prior,
+              wear_v: np.ndarray, opts: Options) -> _Fitted:
+    """The penalized fit of the deviation from the base surface (§4.5); to local
+    interpolation go the wear and sharp-feature points it misses by more than the tolerance
+    and than the noise can explain (:func:`significant_misfit`)."""
+    orient = comp.normals if comp.nominal_normals is None else comp.nominal_normals
+    with single_threaded_blas():
+        base = prior.fit(*smoothing_knots(scan, opts.max_ctrl))
+        smooth = fit_smooth(comp.points, uv, base, orient)
+    sigma_hat = smooth.fit.smoothing.sigma
+    tol = opts.tolerance if opts.tolerance is not None else max(3 * sigma_hat, 1e-4)
+    limit = max(tol, significant_misfit(len(uv)) * sigma_hat)
+    check = (wear_v | smooth.fit.sharp_points) & (np.abs(smooth.misfit) > limit)
+    return _Fitted(smooth.model, check, tol, smooth)
 
 
 def significant_misfit(n: int, level: float = 0.05) -> float:
@@ -507,8 +533,18 @@ def _smoothing_summary(result: Result, check: np.ndarray) -> dict[str, Any]:
     }
 
 
+class _Local(NamedTuple):
+    """The surface after local interpolation, its report, the densified points' uv (K, 2)
+    and the number of triangles they split."""
+
+    surface: NurbsSurface
+    info: dict[str, Any]
+    dense_uv: np.ndarray
+    split: int
+
+
 def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmentation,
-           check: np.ndarray, tol: float, densify: bool, max_ctrl: int):
+           check: np.ndarray, tol: float, densify: bool, max_ctrl: int) -> _Local:
     """Local interpolation targets: the ``check`` points (wear points the model must pass
     within tolerance of); densified points at the centroids and edge midpoints of the wear
     triangles with a check vertex (targets: the model plus the area-weighted residuals of
@@ -517,18 +553,20 @@ def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmenta
     so the fit stays local."""
     faces = comp.faces
     if not check.any():
-        return model, {"iterations": 0, "control_net": list(model.shape), "max_dV_um": 0.0,
-                       "max_dw": 0.0, "max_error_um": 0.0, "within_tolerance": True,
-                       "weight_rejected": 0}, np.zeros((0, 2))
+        return _Local(model, {"iterations": 0, "control_net": list(model.shape),
+                              "max_dV_um": 0.0, "max_dw": 0.0, "max_error_um": 0.0,
+                              "within_tolerance": True, "weight_rejected": 0},
+                      np.zeros((0, 2)), 0)
     current = model.points(uv)
     uv_t = uv
     tg = np.where(check[:, None], comp.points, current)
     nr = comp.normals
     w = np.where(check, 1.0, 0.1)
     check_t = check
-    dense_uv = np.zeros((0, 2))
+    dense_uv, split = np.zeros((0, 2)), 0
     if densify and len(uv) < 4 * model.control.shape[0] * model.control.shape[1]:
         wf = faces[seg.wear & check[faces].any(axis=1)]
+        split = len(wf)
         edges = np.unique(np.sort(np.concatenate([wf[:, [0, 1]], wf[:, [1, 2]], wf[:, [2, 0]]]),
                                   axis=1), axis=0)
         # centroids (1/3 each) and edge midpoints (1/2 each) of the wear triangles
@@ -543,7 +581,7 @@ def _local(model: NurbsSurface, comp: Compensated, uv: np.ndarray, seg: Segmenta
         check_t = np.concatenate([check_t, np.zeros(len(dense_uv), dtype=bool)])
     fit = local_interpolation(model, uv_t, tg, nr, tol, check_t, w, max_ctrl=max_ctrl,
                               min_span=data_spacing(uv, faces))
-    return fit.surface, fit.info, dense_uv
+    return _Local(fit.surface, fit.info, dense_uv, split)
 
 
 def data_spacing(uv: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
