@@ -13,6 +13,7 @@ from functools import cache
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import LinAlgError, cholesky_banded, solve_triangular
+from scipy.linalg.lapack import dtbtrs
 from threadpoolctl import ThreadpoolController
 
 
@@ -46,6 +47,15 @@ def cholesky(ab: np.ndarray) -> np.ndarray | None:
         return cholesky_banded(ab, lower=True, check_finite=False)
     except LinAlgError:
         return None
+
+
+def forward(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """L⁻¹ rhs for the banded Cholesky factor L (one triangular solve: rhsᵀ A⁻¹ rhs is the
+    squared norm of the result)."""
+    x, info = dtbtrs(factor, rhs.reshape(len(rhs), -1), uplo="L")
+    if info:
+        raise LinAlgError(f"banded triangular solve: LAPACK info {info}")
+    return x.reshape(rhs.shape)
 
 
 def log_det(factor: np.ndarray) -> float:

@@ -49,6 +49,7 @@ from toothscan.reconstruct.banded import (
     band_inverse,
     band_trace,
     cholesky,
+    forward,
     log_det,
     lower_band,
     pinned,
@@ -267,15 +268,16 @@ class _Criterion:
         lp = None if cb is None else self.pen.log_pdet(theta, s)
         if lp is None:
             return np.inf
-        beta = cho_solve_banded((cb, True), self.eq.rhs[:, 0], check_finite=False)
-        dp = max(self.eq.yy - float(beta @ self.eq.rhs[:, 0]), 1e-300)
+        w = forward(cb, self.eq.rhs[:, 0])
+        dp = max(self.eq.yy - float(w @ w), 1e-300)  # yᵀy − cᵀA⁻¹c
         return (self.eq.n - NULL_DIM) * np.log(dp) + log_det(cb) - lp
 
 
 def _search_lambda(crit: _Criterion, start: np.ndarray) -> np.ndarray:
     """log λ minimizing V within ± LOG_RANGE of ``start``: the diagonal (both λ scaled
-    together) walked in steps of 3 from ``start`` while V falls, then Newton steps on a
-    quadratic model of V fitted to six points around the best (spacing 1, then 0.3)."""
+    together) walked in steps of 3 from ``start`` while V falls, then a Newton step on a
+    quadratic model of V fitted to six points around the best (spacing 1; a second one,
+    spacing 0.3, where the first moved more than 0.5)."""
     lo, hi = start - LOG_RANGE, start + LOG_RANGE
 
     def v(rho: np.ndarray) -> float:
@@ -287,9 +289,10 @@ def _search_lambda(crit: _Criterion, start: np.ndarray) -> np.ndarray:
         while np.all(np.abs(x - start) <= LOG_RANGE) and (fx := v(x)) < f_best:
             best, f_best = x, fx
             x = x + sign * 3.0
-    for h in (1.0, 0.3):
-        best, f_best = _newton_step(v, best, f_best, h)
-    return np.clip(best, lo, hi)
+    moved, f_best = _newton_step(v, best, f_best, 1.0)
+    if np.max(np.abs(moved - best)) > 0.5:  # far from where it started: once more, finer
+        moved, f_best = _newton_step(v, moved, f_best, 0.3)
+    return np.clip(moved, lo, hi)
 
 
 def _newton_step(v, x0: np.ndarray, f0: float, h: float) -> tuple[np.ndarray, float]:
