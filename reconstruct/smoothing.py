@@ -13,11 +13,12 @@ restricted likelihood (REML), σ² profiled out:
     V(λ) = (n − 4) log(‖y − Bβ̂‖² + β̂ᵀSβ̂) + log|BᵀB + S| − log|S|₊ ,
 
 4 the dimension of the penalty's null space {1, u} x {1, v}; |S|₊ the product of the non-zero
-eigenvalues λ_u e_i + λ_v f_j (e, f those of the one-dimensional DᵀD). With β̂ chosen, the
-effective degrees of freedom are edf = tr((BᵀB + S)⁻¹ BᵀB), the noise σ̂² = RSS / (n − edf),
-and the pointwise standard error of f is σ̂ √(b(u, v)ᵀ (BᵀB + S)⁻¹ b(u, v)) (the Bayesian
-posterior standard deviation, whose band covers the true surface at about its nominal rate
-on average over the surface).
+eigenvalues λ_u e_i + λ_v f_j (e, f those of the one-dimensional DᵀD). With β̂ chosen and H
+the hat matrix, the effective degrees of freedom are edf = tr(H) = tr((BᵀB + S)⁻¹ BᵀB), the
+noise σ̂² = RSS / (n − tr(2H − H²)) (tr(H²) by Hutchinson's estimator), and the pointwise
+standard error of f is s √(b(u, v)ᵀ (BᵀB + S)⁻¹ b(u, v)) with REML's scale s² = RSS /
+(n − edf) (the Bayesian posterior standard deviation, whose band covers the true surface at
+about its nominal rate on average over the surface).
 
 Sharp features (pits) would pull the one smoothing of the whole surface down to theirs and
 let the noise through everywhere. Where the fitted net's second differences stand out of the
