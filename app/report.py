@@ -140,7 +140,8 @@ def _sections() -> list[tuple[str, Section]]:
     from toothscan import report_sections as s
 
     return [("header", s.header), ("verdict", s.verdict), ("topography", s.topography),
-            ("form_terms", s.form_terms), ("segmentation", s.segmentation),
+            ("form_terms", s.form_terms), ("flexibility", s.flexibility),
+            ("segmentation", s.segmentation),
             ("validation", s.validation), ("design_and_plan", s.design_and_plan),
             ("run", s.run), ("correction", s.correction), ("files", s.file_list),
             ("appendix", s.appendix)]

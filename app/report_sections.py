@@ -342,6 +342,40 @@ def _item_status(part: FlankPart, name: str) -> str:
 
 # --- segmentation, validation -----------------------------------------------------------------
 
+def flexibility_rows(summary: dict[str, Any]) -> list[list[str]]:
+    """Rows of the model-flexibility block: the smoothing chosen from the data, its effective
+    degrees of freedom, the noise σ̂ from the residuals and the uncertainty band (µm)."""
+    sm, band = summary.get("smoothing"), summary.get("band_um")
+    if sm is None or band is None:
+        return [["fit", "the source paper's near-interpolating net (no smoothing chosen)"]]
+    rows = [["fit", f"penalized B-spline, smoothing by {sm['method']}, "
+                    f"{sm['net'][0]} × {sm['net'][1]} net"],
+            ["effective degrees of freedom", f"{sm['edf']:.1f} of {sm['points']} points"],
+            ["smoothing λ along profile / face", f"{sm['lambda_u']:.3g} / {sm['lambda_v']:.3g}"],
+            ["sharp features (pits)", f"{sm['sharp_coefficients']} coefficients, "
+                                      f"κ = {sm['kappa_sharp']:.3g}"],
+            ["noise σ̂ from the residuals", f"{summary['sigma_hat_um']:.3f} µm"],
+            [f"uncertainty band ({100 * band['level']:.0f} %), median / p95 / max",
+             f"± {band['median']:.2f} / {band['p95']:.2f} / {band['max']:.2f} µm"],
+            ["points brought in by local interpolation", str(sm["local_points"])]]
+    coverage = summary["toothscan"].get("band_coverage")
+    if coverage is not None:
+        rows.append(["band covers the true flank (validation points)", f"{100 * coverage:.1f} %"])
+    return rows
+
+
+def flexibility(page: Page) -> str:
+    """How far to trust the model: the smoothing chosen from each flank's scan and the
+    pointwise uncertainty band (deviations.csv, ``band_um``)."""
+    blocks = []
+    for part in page.parts:
+        title = f" — {_e(part.label)}" if len(page.parts) > 1 else ""
+        blocks.append(f"<h3>Model flexibility and uncertainty{title}</h3>\n"
+                      + _table(["", ""], flexibility_rows(part.result.summary)))
+    return ("<p>How far to trust each grid value: the smoothing chosen from the scan and the "
+            "pointwise band (deviations.csv, <code>band_um</code>).</p>\n" + "\n".join(blocks))
+
+
 def segmentation(page: Page) -> str:
     panels = []
     for p in page.parts:

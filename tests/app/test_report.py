@@ -15,6 +15,7 @@ from tests.reconstruct.test_pipeline import _scans
 from toothscan.reconstruct.pipeline import Options, reconstruct
 from toothscan.reconstruct.topography import GridSpec
 from toothscan.report import SECTIONS, ReportSettings, write_report
+from toothscan.report_sections import flexibility_rows
 from toothscan.tolerances import load_tolerance
 
 TOLERANCE = """
@@ -115,3 +116,17 @@ def test_sections_are_a_list_others_can_extend(worn_result, worn, tmp_path, monk
     assert page.index("<h2>Correction</h2>") < page.index("Appendix A.")
     assert page.index("<h2>Form terms") < page.index("<h2>Correction</h2>")
     assert "<h2>Correction</h2>" not in before
+
+
+def test_report_shows_the_chosen_flexibility_and_the_band(worn, tmp_path):
+    build, val = _scans(worn)
+    res = reconstruct(build, 1.0, worn, val, worn.true_distance, Options())
+    page = write_report(res, tmp_path, source="scan.csv")["report"].read_text()
+    s = res.summary
+    assert "Model flexibility and uncertainty" in page
+    assert f"{s['smoothing']['edf']:.1f} of {s['smoothing']['points']} points" in page
+    assert f"{s['sigma_hat_um']:.3f} µm" in page
+    assert f"± {s['band_um']['median']:.2f}" in page
+    assert f"{100 * s['toothscan']['band_coverage']:.1f} %" in page
+    interp = reconstruct(build, 1.0, worn, val, worn.true_distance, Options(fit="interpolating"))
+    assert flexibility_rows(interp.summary)[0][1].startswith("the source paper's")
