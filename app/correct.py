@@ -23,7 +23,7 @@ from toothscan.acquisition.store import RunStore
 from toothscan.geometry.correction import Correction, FlankData, fit_correction, unknowns
 from toothscan.geometry.design import Design
 from toothscan.geometry.errors import BadInput
-from toothscan.geometry.files import check_output, write_text
+from toothscan.geometry.files import check_output, output_dir, write_text
 from toothscan.geometry.variables import changed_design, default_variables, value
 from toothscan.rebuild import Rebuilt, rebuild, run_design
 
@@ -56,7 +56,7 @@ class RunCorrection:
     form_before: dict[str, FormStats]
     form_after: dict[str, FormStats]
     residual: dict[str, FormStats]
-    wear_area: float
+    wear_area: float | None
 
 
 def _sides(info: dict[str, Any], flank: str | None) -> list[tuple[int, str]]:
@@ -151,7 +151,8 @@ def correct_run(store: RunStore, run: str, design_path: str | Path | None = None
         _, left = split_form(fd.face, fd.profile, corr.residual[on], unworn, corr.sigma)
         after[fd.side] = FormStats.of(left)
         resid[fd.side] = FormStats.of(corr.residual[on & (corr.weights == 1.0)])
-    area = float(np.mean([b.result.summary["area_ratio"] for b in rebuilt]))
+    areas = [b.result.summary["area_ratio"] for b in rebuilt]
+    area = None if None in areas else float(np.mean(areas))  # None: not determined
     return RunCorrection(run_id, design, member, rebuilt, corr, before, after, resid, area)
 
 
@@ -237,6 +238,7 @@ def to_json(rc: RunCorrection, corrected: Path) -> dict[str, Any]:
 
 def write_correction(rc: RunCorrection, corrected: str | Path, source: str) -> dict[str, Path]:
     """The corrected design at ``corrected`` and correction.json beside it."""
+    output_dir(Path(corrected).parent, "directory of the corrected design")
     path = check_output(corrected, "corrected design")
     _, text = changed_design(rc.design, rc.member, rc.correction.changes(), header(rc, source))
     report = path.parent / CORRECTION_JSON

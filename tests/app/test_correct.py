@@ -148,7 +148,7 @@ def tiny_run(loop_dir) -> tuple[Path, str]:
     (["--design", str(example("spiral-bevel-38x51.toml"))], "is not the run's design"),
     (["--design", "CORRUPT"], "not valid TOML"),
     ([], "16 measured points for 8 unknowns"),
-    (["-o", "/proc/no/such/dir/c.toml", "--variables", "radial_setting"], "cannot write"),
+    (["-o", "/proc/no/such/dir/c.toml", "--variables", "radial_setting"], "cannot create"),
 ])
 def test_bad_input_is_one_line_and_exit_2(capsys, tiny_run, tmp_path, args, message):
     db, run = tiny_run
@@ -199,7 +199,7 @@ def test_closed_loop_of_the_formate_gear(tmp_path):
 @pytest.mark.slow
 def test_closed_loop_of_the_generated_pinion(tmp_path):
     _loop(tmp_path, "pinion", "new", (0,), grid_plan(DESIGN, "pinion", "both", 7, 9))
-    _loop(tmp_path, "pinion", "severe", (1,), grid_plan(DESIGN, "pinion", "both", 9, 11))
+    _loop(tmp_path, "pinion", "severe", (1,), grid_plan(DESIGN, "pinion", "both", 11, 15))
 
 
 def test_the_loop_keeps_the_truth_honest(tmp_path):
