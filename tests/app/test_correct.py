@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tests.acquisition.helpers import ROOT, cli
+from tests.robustness.helpers import cli as run_cli
 from toothscan.acquisition.store import RunStore
 from toothscan.closed_loop import closed_loop, scan_cut
 from toothscan.correct import correct_run
@@ -31,13 +32,12 @@ ERROR = {(s, k): v for s in ("concave", "convex")
                       ("machine_root_angle", 0.02))}
 
 
-def _scan(capsys, tmp: Path, db: Path, cut_text: str, plan: Path, name: str,
+def _scan(tmp: Path, db: Path, cut_text: str, plan: Path, name: str,
           scenario: str = "severe", seed: int = 1) -> str:
     cut = tmp / f"{name}.toml"
     cut.write_text(cut_text)
     url = f"sim://?scenario={scenario}&seed={seed}&accel=0&cut={cut}"
-    code, out, err = cli(capsys, "scan", "--plan", str(plan), "--instrument", url,
-                         "--db", str(db))
+    code, out, err = run_cli("scan", "--plan", str(plan), "--instrument", url, "--db", str(db))
     assert code == 0, err
     return out.splitlines()[0]
 
@@ -54,18 +54,30 @@ def gear_plan(loop_dir) -> Path:
     return path
 
 
-def test_correct_writes_the_corrected_design_and_closes_the_loop(capsys, loop_dir, gear_plan):
+@pytest.fixture(scope="module")
+def first_loop(loop_dir, gear_plan) -> dict:
+    """A gear cut by a mis-set machine, scanned and corrected; then re-cut with the corrected
+    settings plus the same machine error and corrected again (both outputs kept)."""
     db = loop_dir / "runs.db"
-    run = _scan(capsys, loop_dir, db, changed_design(DESIGN, "gear", ERROR)[1], gear_plan, "cut")
-    out_dir = loop_dir / "first"
-    code, out, err = cli(capsys, "correct", run, "--db", str(db), "-o",
-                         str(out_dir / "corrected.toml"))
-    assert code == 0, err
+    run = _scan(loop_dir, db, changed_design(DESIGN, "gear", ERROR)[1], gear_plan, "cut")
+    first = run_cli("correct", run, "--db", str(db), "-o",
+                    str(loop_dir / "first" / "corrected.toml"))
+    assert first[0] == 0, first[2]
+    corrected = load_design(loop_dir / "first" / "corrected.toml")
+    recut = changed_design(corrected, "gear", ERROR)[1]
+    run2 = _scan(loop_dir, db, recut, gear_plan, "recut", seed=2)
+    second = run_cli("correct", run2, "--db", str(db), "-o",
+                     str(loop_dir / "second" / "corrected.toml"))
+    assert second[0] == 0, second[2]
+    return {"run": run, "out": first[1]}
+
+
+def test_correct_writes_the_corrected_design_and_closes_the_loop(loop_dir, first_loop):
+    run, out, out_dir = first_loop["run"], first_loop["out"], loop_dir / "first"
     assert "the run is worn" in out and "wear is not a machine error" in out
     assert "sliding_base" in out and "not separable from" in out
     text = (out_dir / "corrected.toml").read_text()
     assert text.startswith(f"# Corrected by `toothscan correct` from run {run}")
-    corrected = load_design(out_dir / "corrected.toml")
     data = json.loads((out_dir / "correction.json").read_text())
     assert data["run_id"] == run and data["member"] == "gear" and data["worn"]
     assert data["flanks"] == ["concave", "convex"]
@@ -89,18 +101,13 @@ def test_correct_writes_the_corrected_design_and_closes_the_loop(capsys, loop_di
             assert (value == old) == (change["correction"] == 0.0), key
     assert raw["pinion"] == DESIGN.raw["pinion"] and raw["gear"]["cutter"] == DESIGN.raw[
         "gear"]["cutter"]
-    # re-cut with the corrected settings plus the same machine error, re-measure
-    recut = changed_design(corrected, "gear", ERROR)[1]
-    run2 = _scan(capsys, loop_dir, db, recut, gear_plan, "recut", seed=2)
-    code, out, err = cli(capsys, "correct", run2, "--db", str(db), "-o",
-                         str(loop_dir / "second" / "corrected.toml"))
-    assert code == 0, err
     again = json.loads((loop_dir / "second" / "correction.json").read_text())
     after = max(f["rms_um"] for f in again["form_before"].values())
     assert after <= 0.1 * before, (before, after)
 
 
-def test_the_report_gains_a_correction_section(capsys, loop_dir):
+
+def test_the_report_gains_a_correction_section(capsys, loop_dir, first_loop):
     db = loop_dir / "runs.db"
     data = json.loads((loop_dir / "first" / "correction.json").read_text())
     code, _, err = cli(capsys, "report", data["run_id"], "--db", str(db), "--flank", "concave",
