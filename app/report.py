@@ -247,10 +247,10 @@ def _plan_files(built: Rebuilt | None, out: Path, files: dict[str, Path]) -> Sca
     info = built.info
     plan = ScanPlan.from_dict(info["plan"], "stored plan") if info.get("plan") else None
     if plan is not None and built.design is not None:
-        from toothscan.plots import plot_plan
+        from toothscan.plan_svg import plan_svg
 
-        files["plan_png"] = out / "plan.png"
-        plot_plan(plan, built.design, files["plan_png"])
+        files["plan_svg"] = out / "plan.svg"
+        write_text(files["plan_svg"], plan_svg(plan, built.design), "plan picture")
     files["run"] = out / "run.json"
     write_json(files["run"], {k: v for k, v in info.items() if k != "plan"})
     return plan

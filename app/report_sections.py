@@ -435,7 +435,7 @@ def design_and_plan(page: Page) -> str:
                  ["measure lines", _e(f"{len(measure)} × {len(measure[0]) if measure else 0}")],
                  ["validation lines", _e(len(plan.lines) - len(measure))],
                  ["probe radius", _e(f"{plan.probe_radius:g} mm")], ["teeth", _e(plan.teeth)]]
-    img = '<p><img src="plan.png" alt="plan"></p>' if "plan_png" in page.files else ""
+    img = '<p><img src="plan.svg" alt="plan"></p>' if "plan_svg" in page.files else ""
     return f"<h2>Design and plan</h2>\n{_table(['', ''], rows)}\n{img}"
 
 

@@ -93,8 +93,9 @@ class Frame:
         cx, cy = self.x0 + self.w / 2, self.y0 + self.h / 2
         parts.append(f'<text x="{cx}" y="{self.y0 + self.h + 32}" text-anchor="middle" {FONT}>'
                      f'{html.escape(x_label)}</text>')
-        parts.append(f'<text x="14" y="{cy}" text-anchor="middle" {FONT} '
-                     f'transform="rotate(-90 14 {cy})">{html.escape(y_label)}</text>')
+        lx = self.x0 - 42
+        parts.append(f'<text x="{lx}" y="{cy}" text-anchor="middle" {FONT} '
+                     f'transform="rotate(-90 {lx} {cy})">{html.escape(y_label)}</text>')
         parts.append(f'<text x="{cx}" y="{self.y0 - 12}" text-anchor="middle" '
                      f'font-family="sans-serif" font-size="13">{html.escape(title)}</text>')
         return "".join(parts)

@@ -56,7 +56,7 @@ def test_offline_reprocessing_gives_the_live_model(demo) -> None:
 def test_report_files_and_figures(demo) -> None:
     res, out = demo
     for name in ("report.html", "model.json", "mesh.ply", "segmentation.json", "deviations.csv",
-                 "summary.json", "plan.png", "topography.svg", "segmentation.svg", "errors.svg",
+                 "summary.json", "plan.svg", "topography.svg", "segmentation.svg", "errors.svg",
                  "run.json", "runs.db", "run.jsonl", "plan.json"):
         assert (out / name).stat().st_size > 0, name
     for png in out.glob("*.png"):
@@ -69,7 +69,7 @@ def test_report_files_and_figures(demo) -> None:
                 "Appendix A. Comparison with the source paper"]
     at = [page.index(f">{section}") for section in sections]
     assert at == sorted(at)  # in this order, the source paper's table last
-    for img in ("plan.png", "topography.svg", "segmentation.svg", "errors.svg"):
+    for img in ("plan.svg", "topography.svg", "segmentation.svg", "errors.svg"):
         assert f'src="{img}"' in page
     summary = json.loads((out / "summary.json").read_text())
     assert summary["toothscan"]["points"] >= 7 * 13
