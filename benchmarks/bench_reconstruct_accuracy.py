@@ -257,12 +257,12 @@ def write_tables(runs: dict[tuple[str, str, float], Runs],
     write_table("reconstruct_dents",
                 "Model error against the true flank at the dent centres, µm (σ 0.3 µm, seeds "
                 "1-5)",
-                ["scenario", "method", "dent", "centres", "true depth µm", "mean |error|",
-                 "max |error|", "goal"], dent_rows)
+                ["scenario", "method", "dent", "centres", "true depth µm", "mean abs error",
+                 "max abs error", "goal"], dent_rows)
     write_table("reconstruct_noise",
                 "Noise estimate σ̂ against the simulator's σ, µm (seeds 1-5; before: second "
                 "differences along the lines, toothscan: residuals of the penalized fit)",
-                ["scenario", "σ", "before σ̂", "toothscan σ̂", "worst |σ̂/σ - 1|", "goal",
+                ["scenario", "σ", "before σ̂", "toothscan σ̂", "worst abs(σ̂/σ - 1)", "goal",
                  "band coverage %", "coverage goal"], noise_rows)
     write_table("reconstruct_variants",
                 "Method variants at seed 1, σ 0.3 µm (validation errors µm; IoU of the wear "

@@ -71,7 +71,8 @@ def cell(name: str, row: dict[str, str], column: str) -> str:
         if column not in header or not all(k in header for k in row):
             continue
         for r in rows:
-            if all(r[header.index(k)].startswith(v) for k, v in row.items()):
+            if len(r) == len(header) and all(r[header.index(k)].startswith(v)
+                                             for k, v in row.items()):
                 return r[header.index(column)]
     return "?"
 
