@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
 
 def entry() -> None:
     """The ``toothscan`` console script: runs the command line, flushes, and leaves without
-    tearing the interpreter down (numpy's, scipy's and trimesh's module teardown costs about
+    tearing the interpreter down (numpy's and scipy's module teardown costs about
     0.1 s of a 1 s command). Every command has closed its files, stores and servers by the
     time it returns, and nothing toothscan uses relies on atexit handlers."""
     code = run()
