@@ -44,6 +44,8 @@ _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:-]{0,63}")
 _HASH = re.compile(r"[0-9a-f]{0,64}")
 _CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
 FLANKS = ("concave", "convex", "")
+MEMBERS = ("gear", "pinion", "")
+ROLES = ("measure", "validation")
 
 _INTS = {  # key -> (lo, hi) of the integer fields
     "line_id": (0, MAX_LINE_ID),
@@ -130,6 +132,8 @@ def _check_start(name: str, doc: dict[str, Any]) -> None:
     _flat_object(name, "instrument", doc["instrument"])
     _text(name, "operator", doc["operator"], MAX_NAME)
     _flat_object(name, "part", doc["part"])
+    if doc.get("member", "") not in MEMBERS:
+        raise _fail(name, "member", doc["member"], "'gear', 'pinion' or ''")
     radius = _number(doc["probe_radius"])
     if radius is None or not 0.0 < radius <= MAX_PROBE_RADIUS:
         raise _fail(name, "probe_radius", doc["probe_radius"],
@@ -231,6 +235,9 @@ class RunChecks:
             if abs(plan.probe_radius - float(doc["probe_radius"])) > 1e-9:
                 raise ValueError(f"start document: probe_radius {doc['probe_radius']} is not "
                                  f"the plan's {plan.probe_radius}")
+            if doc.get("member") and doc["member"] != plan.member:
+                raise ValueError(f"start document: member {doc['member']!r} is not the plan's "
+                                 f"{plan.member!r}")
             checks.lines = {line.id: PlannedLine(len(line), line.tooth, line.flank,
                                                  line.probe_centres) for line in plan.lines}
         return checks

@@ -26,6 +26,7 @@ from toothscan.geometry.errors import BadInput
 from toothscan.geometry.files import check_output, output_dir, write_text
 from toothscan.geometry.variables import changed_design, default_variables, value
 from toothscan.rebuild import Rebuilt, rebuild, run_design
+from toothscan.rebuild import run_member as member_of
 
 UM = 1e3
 CORRECTION_JSON = "correction.json"
@@ -98,7 +99,7 @@ def measured(store: RunStore, run: str, design_path: str | Path | None = None,
     if design is None:
         raise BadInput(f"run {run_id}: its design ({info['design_hash'][:12] or 'none'}) is "
                        "not a shipped example: give it with --design")
-    run_member = (info.get("plan") or {}).get("member", "gear")
+    run_member = member_of(info)
     if member is not None and member != run_member:
         raise BadInput(f"run {run_id} measured the {run_member}, not the {member}")
     combos = _sides(info, flank)

@@ -21,10 +21,16 @@ from toothscan.reconstruct.scan import MIN_LINES
 
 
 class LiveReconstruction(LiveModel, DocumentRouter):
-    """A :class:`LiveModel` fed by the documents of a run (see docs/interfaces.md)."""
+    """A :class:`LiveModel` fed by the documents of a run (see docs/interfaces.md); the
+    lines come from the plan of the ``start`` document, else from ``declared`` (the stored
+    lines of a run without plan: an import)."""
+
+    declared: list[PlannedLine] | None = None
 
     def on_start(self, doc: dict[str, Any]) -> None:
-        self.begin(float(doc["probe_radius"]), planned_lines(doc.get("plan")))
+        plan = doc.get("plan")
+        self.begin(float(doc["probe_radius"]),
+                   planned_lines(plan) if plan is not None else self.declared or [])
 
     def on_line_start(self, doc: dict[str, Any]) -> None:
         self.start_line(int(doc["line_id"]), int(doc.get("attempt", 1)))
@@ -52,9 +58,12 @@ def planned_lines(plan: dict[str, Any] | None) -> list[PlannedLine]:
 
 def reconstruct_documents(docs: Iterable[tuple[str, dict[str, Any]]],
                           flank: Flank | None = None, opts: Options | None = None,
-                          validation: Iterable[int] = ()) -> Result:
-    """Offline path: replay a stored run's documents through the live consumer."""
+                          validation: Iterable[int] = (),
+                          declared: list[PlannedLine] | None = None) -> Result:
+    """Offline path: replay a stored run's documents through the live consumer
+    (``declared``: the lines of a run without plan, with their normals)."""
     live = LiveReconstruction(flank, opts, validation)
+    live.declared = declared or []
     for name, doc in docs:
         live(name, doc)
     if live.result is None:

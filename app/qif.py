@@ -31,6 +31,7 @@ import numpy as np
 
 from toothscan.geometry.files import atomic_path
 from toothscan.geometry.plan import ScanPlan
+from toothscan.rebuild import run_member
 
 if TYPE_CHECKING:
     from toothscan.acquisition.store import RunStore
@@ -106,7 +107,6 @@ def qif_document(store: RunStore, parts: Sequence[FlankPart], settings: ReportSe
     plan = ScanPlan.from_dict(info["plan"], "stored plan") if info.get("plan") else None
     lines = list(store.committed_lines(built.run_id))
     features = _features(root, ids, parts, plan, lines)
-    features["roles"] = {ln.id: ln.role for ln in plan.lines} if plan is not None else {}
     chars = _characteristics(root, ids, standard, parts, features, settings)
     _results(root, ids, info, built, (device, software), parts, lines, features, chars)
     root.set("idMax", str(ids.last))
@@ -343,8 +343,7 @@ def _results(root: ET.Element, ids: Ids, info: dict[str, Any], built: Any,
     sets = _el(mr, "MeasuredPointSets", n=len(lines))
     for line, attempt, samples in lines:
         _point_set(sets, set_ids[line.line_id], line, attempt, samples, info, device,
-                   features.get("nominal_sets", {}).get(line.line_id),
-                   features["roles"].get(line.line_id))
+                   features.get("nominal_sets", {}).get(line.line_id), line.role)
     _measured_characteristics(mr, ids, chars, feature_meas)
     statuses = [p.verdict.status for p in parts if p.verdict is not None]
     overall = ("NOT_CALCULATED" if not statuses else
@@ -373,7 +372,8 @@ def _traceability(trace: ET.Element, info: dict[str, Any], run_id: str, software
     _attributes(trace, {"run_id": run_id, "status": info["status"],
                         "reason": info.get("reason") or "", "design_hash": info["design_hash"],
                         "created": repr(float(info["created"])),
-                        "probe_radius": repr(float(info["probe_radius"]))})
+                        "probe_radius": repr(float(info["probe_radius"])),
+                        "member": run_member(info)})
 
 
 def _measured_features(mr: ET.Element, ids: Ids, parts: Sequence[FlankPart], lines: list,

@@ -61,6 +61,7 @@ class QifRun:
     stopped: float | None
     lines: list[QifLine] = field(default_factory=list)
     inspection_status: str = ""
+    member: str = ""
 
 
 class _Reader:
@@ -139,7 +140,8 @@ def read_qif(path: str | Path) -> QifRun:
                  instrument, probe_radius, _seconds(trace.findtext(f"{Q}InspectionStart")),
                  _seconds(trace.findtext(f"{Q}InspectionEnd")),
                  inspection_status=results.findtext(
-                     f"{Q}InspectionStatus/{Q}InspectionStatusEnum", ""))
+                     f"{Q}InspectionStatus/{Q}InspectionStatusEnum", ""),
+                 member=meta.get("member", ""))
     for node in r.find(results, "q:MeasuredPointSets"):
         run.lines.append(_line(r, node))
     if not run.lines:
@@ -184,10 +186,12 @@ def import_qif(store: RunStore, path: str | Path) -> str:
         if ln.normals is not None:
             normals = np.zeros((ln.n_targets, 3))
             normals[ln.index] = ln.normals
-        stored.append(StoredLine(ln.line_id, ln.tooth, ln.flank, ln.n_targets, normals))
+        stored.append(StoredLine(ln.line_id, ln.tooth, ln.flank, ln.n_targets, normals,
+                                 ln.role or "measure"))
     with store.deferred():
         store("start", {"run_id": run.run_id, "time": run.created, "plan": None,
-                        "design_hash": run.design_hash, "instrument": run.instrument,
+                        "design_hash": run.design_hash, "member": run.member,
+                        "instrument": run.instrument,
                         "operator": run.operator, "part": run.part,
                         "probe_radius": run.probe_radius})
         store.declare_lines(run.run_id, stored)

@@ -56,9 +56,15 @@ def run_design(info: dict[str, Any], design_path: str | Path | None) -> Design |
 
 
 def validation_lines(info: dict[str, Any]) -> set[int]:
-    """Line ids the plan marks as validation lines (measured, never used to build)."""
-    plan = info.get("plan") or {}
-    return {int(line["id"]) for line in plan.get("lines", []) if line.get("role") == "validation"}
+    """Line ids of the validation lines (measured, never used to build): the plan's, or
+    the declared roles of a run without plan (an import)."""
+    return {int(line["line_id"]) for line in info["lines"] if line.get("role") == "validation"}
+
+
+def run_member(info: dict[str, Any]) -> str:
+    """The member the run measured: the plan's, else the one stored (an import), else the
+    gear."""
+    return (info.get("plan") or {}).get("member") or info.get("member") or "gear"
 
 
 def rebuild(store: RunStore, run: str, design_path: str | Path | None = None,
@@ -94,16 +100,20 @@ def rebuild_all(store: RunStore, run: str, design_path: str | Path | None = None
 def _rebuild_one(store: RunStore, run_id: str, info: dict[str, Any], tooth: int, flank: str,
                  design: Design | None) -> Rebuilt:
     from toothscan.live import reconstruct_documents
+    from toothscan.reconstruct.live import PlannedLine
 
     nominal: NominalFlank | None = None
     if design is not None:
-        member = (info["plan"] or {}).get("member", "gear")
-        nominal = nominal_flank(design, member=member, side=flank)
+        nominal = nominal_flank(design, member=run_member(info), side=flank)
     keep = {li["line_id"] for li in info["lines"] if (li["tooth"], li["flank"]) == (tooth, flank)}
     stops = sum(session["exit_status"] is not None for session in info["sessions"])
     validation = validation_lines(info) & keep
+    declared = None
+    if info["plan"] is None:  # an import: the stored lines carry the normals
+        declared = [PlannedLine(li.line_id, li.tooth, li.flank, li.normals)
+                    for li in store.stored_lines(run_id)]
     result = reconstruct_documents(_one_session(store.replay(run_id), keep, stops), nominal,
-                                   validation=validation)
+                                   validation=validation, declared=declared)
     return Rebuilt(run_id, info, tooth, flank, design, result, validation, nominal)
 
 

@@ -113,11 +113,11 @@ class StoreReader:
         return BadInput(f"{self.path}: run {run_id} is damaged ({why[:200]})")
 
     def _details(self, run: int, summary: dict[str, Any]) -> None:
-        (plan, design_hash, radius), = self.db.query(
-            "SELECT plan, design_hash, probe_radius FROM runs WHERE id=?", (run,))
+        (plan, design_hash, radius, member), = self.db.query(
+            "SELECT plan, design_hash, probe_radius, member FROM runs WHERE id=?", (run,))
         summary.update(plan=None if plan is None else unpack_plan(plan),
                        design_hash=_text(design_hash, "design_hash"),
-                       probe_radius=_radius(radius))
+                       probe_radius=_radius(radius), member=_text(member, "member"))
         summary["sessions"] = [
             {"session": s, "started": _time(t0, "session start"),
              "instrument": _object(inst, "instrument"),
@@ -130,7 +130,7 @@ class StoreReader:
             "SELECT line_id, attempt, started, ended, n_samples, status FROM attempts"
             " WHERE run=? ORDER BY ord", (run,))
         summary["lines"] = _lines(self.db.query(
-            "SELECT line_id, tooth, flank, n_targets FROM lines WHERE run=? ORDER BY pos",
+            "SELECT line_id, tooth, flank, n_targets, role FROM lines WHERE run=? ORDER BY pos",
             (run,)), attempts)
         summary["faults"] = [
             {"line_id": lid, "kind": kind, "command": cmd, "detail": detail, "action": action,
@@ -147,6 +147,11 @@ class StoreReader:
         and its samples (:data:`SAMPLE_DTYPE`) ordered by target index."""
         return self._guarded(run_id, self._committed_lines(run_id))
 
+    def stored_lines(self, run_id: str) -> list[StoredLine]:
+        """Every line of the run in plan order with its role and target normals (if known),
+        without samples."""
+        return list(self._guarded(run_id, (line for line, _ in self._lines(run_id, False))))
+
     def _guarded(self, run_id: str, items: Iterator[Any]) -> Iterator[Any]:
         """``items``, with a run that turns out damaged while read as BadInput."""
         if self.status(run_id) == "damaged":
@@ -159,6 +164,12 @@ class StoreReader:
             raise self._damaged(run_id, f"{type(exc).__name__}: {exc}") from None
 
     def _committed_lines(self, run_id: str) -> Iterator[tuple[StoredLine, int, np.ndarray]]:
+        run = self._run_key(run_id)
+        for line, attempt in self._lines(run_id, True):
+            yield line, attempt, self._samples(run, line.line_id, attempt)
+
+    def _lines(self, run_id: str, committed: bool) -> Iterator[tuple[StoredLine, int | None]]:
+        """The run's lines (only those with a committed attempt, or all) and that attempt."""
         import numpy as np
 
         run = self._run_key(run_id)
@@ -167,14 +178,14 @@ class StoreReader:
                 "SELECT line_id, nx, ny, nz FROM targets WHERE run=? ORDER BY line_id, idx",
                 (run,)):
             normals.setdefault(line_id, []).append((nx, ny, nz))
-        for line_id, tooth, flank, n_targets, attempt in self.db.query(
-                "SELECT l.line_id, l.tooth, l.flank, l.n_targets, a.attempt FROM lines l JOIN "
-                "attempts a ON a.run=l.run AND a.line_id=l.line_id AND a.status='committed' "
-                "WHERE l.run=? ORDER BY l.pos", (run,)):
+        join = "JOIN" if committed else "LEFT JOIN"
+        for line_id, tooth, flank, n_targets, role, attempt in self.db.query(
+                "SELECT l.line_id, l.tooth, l.flank, l.n_targets, l.role, a.attempt FROM lines l"
+                f" {join} attempts a ON a.run=l.run AND a.line_id=l.line_id AND"
+                " a.status='committed' WHERE l.run=? ORDER BY l.pos", (run,)):
             known = normals.get(line_id)
-            line = StoredLine(line_id, tooth, flank, n_targets,
-                              np.array(known, dtype=float) if known else None)
-            yield line, attempt, self._samples(run, line_id, attempt)
+            yield StoredLine(line_id, tooth, flank, n_targets,
+                             np.array(known, dtype=float) if known else None, role), attempt
 
     def _samples(self, run: int, line_id: int, attempt: int) -> np.ndarray:
         import numpy as np
@@ -193,14 +204,14 @@ class StoreReader:
 
     def _replay(self, run_id: str) -> Iterator[tuple[str, dict[str, Any]]]:
         run = self._run_key(run_id)
-        (plan, design_hash, radius, operator, part), = self.db.query(
-            "SELECT plan, design_hash, probe_radius, operator, part FROM runs WHERE id=?",
+        (plan, design_hash, radius, operator, part, member), = self.db.query(
+            "SELECT plan, design_hash, probe_radius, operator, part, member FROM runs WHERE id=?",
             (run,))
         lines = {lid: (tooth, flank, n) for lid, tooth, flank, n in self.db.query(
             "SELECT line_id, tooth, flank, n_targets FROM lines WHERE run=?", (run,))}
         start = {"run_id": run_id, "plan": None if plan is None else unpack_plan(plan),
                  "design_hash": design_hash, "operator": operator, "part": json.loads(part),
-                 "probe_radius": radius}
+                 "probe_radius": radius, "member": member}
         for _, kind, row in self._events(run):
             if kind == "start":
                 yield "start", {**start, "time": row[2], "instrument": json.loads(row[3])}
@@ -257,10 +268,10 @@ def _lines(rows: list[tuple], attempts: list[tuple]) -> list[dict[str, Any]]:
         count[line_id] = count.get(line_id, 0) + 1
         if status == "committed":
             committed[line_id] = (attempt, n_samples)
-    return [{"line_id": lid, "tooth": tooth, "flank": flank, "n_targets": n,
+    return [{"line_id": lid, "tooth": tooth, "flank": flank, "n_targets": n, "role": role,
              "attempts": count.get(lid, 0), "committed": committed.get(lid, (None, None))[0],
              "n_samples": committed.get(lid, (None, None))[1]}
-            for lid, tooth, flank, n in rows]
+            for lid, tooth, flank, n, role in rows]
 
 
 STATUSES = ("running", "success", "abort", "fail")

@@ -23,7 +23,7 @@ from toothscan.geometry.errors import BadInput
 from toothscan.geometry.files import protect, unprotect
 
 APPLICATION_ID = 0x54534331  # "TSC1"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 SCHEMA = """
 CREATE TABLE runs (
@@ -36,7 +36,8 @@ CREATE TABLE runs (
     operator TEXT NOT NULL,
     part TEXT NOT NULL,
     status TEXT NOT NULL,
-    reason TEXT NOT NULL DEFAULT ''
+    reason TEXT NOT NULL DEFAULT '',
+    member TEXT NOT NULL DEFAULT ''
 );
 CREATE TABLE sessions (
     run INTEGER NOT NULL REFERENCES runs(id),
@@ -61,6 +62,7 @@ CREATE TABLE lines (
     tooth INTEGER NOT NULL,
     flank TEXT NOT NULL,
     n_targets INTEGER NOT NULL,
+    role TEXT NOT NULL DEFAULT 'measure',
     PRIMARY KEY (run, line_id)
 ) WITHOUT ROWID;
 CREATE TABLE targets (
@@ -231,10 +233,27 @@ class Database:
             raise BadInput(f"{self.path}: not a toothscan run store (SQLite application id "
                            f"{app_id:#x})")
         version = self.conn.execute("PRAGMA user_version").fetchone()[0]
-        if version != SCHEMA_VERSION:
+        if version == 1:
+            self._upgrade_v1()
+        elif version != SCHEMA_VERSION:
             raise BadInput(f"{self.path}: run store schema version {version} is not supported "
-                           f"(expected {SCHEMA_VERSION})")
+                           f"(expected {SCHEMA_VERSION}, or 1 to upgrade)")
         self.conn.execute("SELECT count(*) FROM runs").fetchone()
+
+    def _upgrade_v1(self) -> None:
+        """Schema 1 -> 2: ``runs.member`` and ``lines.role``, filled from each run's plan
+        (docs/run-store.md, "Schema versions"). A store that cannot be written is upgraded
+        in temporary copies of those two tables, for this connection only."""
+        writable = not self.read_only and os.access(self.path, os.W_OK)
+        if not writable:
+            for table in ("runs", "lines"):
+                self.conn.execute(f"CREATE TEMP TABLE {table} AS SELECT * FROM main.{table}")
+            _add_v2_columns(self.conn)
+            return
+        with self.transaction() as conn:  # another process may be upgrading it too
+            if conn.execute("PRAGMA user_version").fetchone()[0] == 1:
+                _add_v2_columns(conn)
+                conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def query(self, sql: str, args: tuple = ()) -> list[tuple]:
         """All rows of one statement."""
@@ -245,6 +264,23 @@ class Database:
         with self.lock:
             unprotect(self.path)
             self.conn.close()
+
+
+def _add_v2_columns(conn: sqlite3.Connection) -> None:
+    """Add ``runs.member`` and ``lines.role`` and fill them from the runs' plans."""
+    conn.execute("ALTER TABLE runs ADD COLUMN member TEXT NOT NULL DEFAULT ''")
+    conn.execute("ALTER TABLE lines ADD COLUMN role TEXT NOT NULL DEFAULT 'measure'")
+    for run, text in conn.execute("SELECT id, plan FROM runs WHERE plan IS NOT NULL").fetchall():
+        try:
+            plan = json.loads(text)
+            member = str(plan.get("member", ""))
+            validation = [int(line["id"]) for line in plan["lines"]
+                          if line.get("role") == "validation"]
+        except (ValueError, TypeError, KeyError, AttributeError):
+            continue  # a damaged plan stays damaged (the reader says so)
+        conn.execute("UPDATE runs SET member=? WHERE id=?", (member, run))
+        conn.executemany("UPDATE lines SET role='validation' WHERE run=? AND line_id=?",
+                         [(run, line_id) for line_id in validation])
 
 
 def _busy(exc: sqlite3.OperationalError) -> bool:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 from itertools import repeat
 from typing import TYPE_CHECKING, Any
 
-from toothscan.acquisition.checks import PlannedLine, RunChecks, check_document
+from toothscan.acquisition.checks import ROLES, PlannedLine, RunChecks, check_document
 from toothscan.acquisition.documents import DocumentRouter, samples_arrays
 from toothscan.acquisition.store.schema import Database, pack_plan
 
@@ -35,14 +35,16 @@ CHECKPOINTS = ("start", "line_end", "stop")
 
 @dataclass
 class StoredLine:
-    """A line of a run as the store records it: its place and the normals of its targets
-    (unit, out of the material; None when the run does not know them)."""
+    """A line of a run as the store records it: its place, the normals of its targets
+    (unit, out of the material; None when the run does not know them) and its role
+    ('measure' builds the model, 'validation' checks it)."""
 
     line_id: int
     tooth: int
     flank: str
     n_targets: int
     normals: np.ndarray | None = None
+    role: str = "measure"
 
 
 @dataclass
@@ -159,6 +161,10 @@ class StoreWriter(DocumentRouter):
         with self.db.lock:
             if run_id not in self._checks:
                 raise ValueError(f"run {run_id} has no start document in this stream")
+            bad = [li for li in lines if li.role not in ROLES]
+            if bad:
+                raise ValueError(f"line {bad[0].line_id}: role {bad[0].role!r} is not one of "
+                                 f"{', '.join(ROLES)}")
             self._checks[run_id].declare({li.line_id: PlannedLine(li.n_targets, li.tooth,
                                                                   li.flank) for li in lines})
             self._pending.append(("declare", (run_id, lines)))
@@ -197,11 +203,13 @@ class StoreWriter(DocumentRouter):
 
     def _new_run(self, doc: dict[str, Any]) -> int:
         plan = doc["plan"]
+        member = plan["member"] if plan is not None else doc.get("member", "")
         run = self._sql(
             "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius, operator,"
-            " part, status) VALUES (?,?,?,?,?,?,?, 'running')",
+            " part, status, member) VALUES (?,?,?,?,?,?,?, 'running', ?)",
             (doc["run_id"], doc["time"], None if plan is None else pack_plan(plan),
-             doc["design_hash"], doc["probe_radius"], doc["operator"], json.dumps(doc["part"])),
+             doc["design_hash"], doc["probe_radius"], doc["operator"], json.dumps(doc["part"]),
+             member),
         ).lastrowid
         if plan is not None:
             self._declare(run, plan_lines(plan))
@@ -223,8 +231,9 @@ class StoreWriter(DocumentRouter):
 
     def _declare(self, run: int, lines: list[StoredLine]) -> None:
         self._conn.executemany(  # type: ignore[union-attr]
-            "INSERT INTO lines VALUES (?,?,?,?,?,?)",
-            [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets)
+            "INSERT INTO lines (run, line_id, pos, tooth, flank, n_targets, role)"
+            " VALUES (?,?,?,?,?,?,?)",
+            [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets, li.role)
              for pos, li in enumerate(lines)])
         import numpy as np
 
@@ -302,9 +311,10 @@ def plan_lines(plan: dict[str, Any]) -> list[StoredLine]:
     source = getattr(plan, "source", None)  # a PlanDict: its plan's arrays
     if source is not None:
         return [StoredLine(line.id, line.tooth, line.flank or source.flank, len(line),
-                           line.normals) for line in source.lines]
+                           line.normals, line.role) for line in source.lines]
     return [
         StoredLine(line["id"], line.get("tooth", 0), line.get("flank") or plan["flank"],
-                   len(line["targets"]), np.array([t["normal"] for t in line["targets"]]))
+                   len(line["targets"]), np.array([t["normal"] for t in line["targets"]]),
+                   line.get("role", "measure"))
         for line in plan["lines"]
     ]

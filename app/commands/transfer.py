@@ -29,7 +29,8 @@ if TYPE_CHECKING:
 @click.option("--flank", type=click.Choice(["concave", "convex"]), default=None,
               help="CSV, QIF: only the lines (QIF: the reconstruction) of this flank.")
 @click.option("--design", "design_path", type=click.Path(dir_okay=False), default=None,
-              help="QIF: the run's design file (default: the shipped example with its hash).")
+              help="CSV, QIF: the run's design file (default: the shipped example with its "
+                   "hash).")
 @click.option("--tolerance", "tolerance_path", type=click.Path(dir_okay=False), default=None,
               help="QIF: tolerance file (docs/tolerances.md): limits and PASS / FAIL status.")
 @click.option("--grid", default=None, metavar="FACExPROFILE",
@@ -47,7 +48,12 @@ def export(run: str, db: str, fmt: str, output: str, tooth: int | None, flank: s
             click.echo(f"{run_id}: QIF 3.0, {n} bytes -> {output}")
             return
         if fmt == "csv":
-            n = export_csv(store, run_id, output, tooth, flank)
+            name = None
+            if design_path is not None:
+                from toothscan.rebuild import run_design
+
+                name = run_design(store.run(run_id), design_path).name
+            n = export_csv(store, run_id, output, tooth, flank, name)
             click.echo(f"{run_id}: {n} samples -> {output}")
             return
         n = write_jsonl(output, store.replay(run_id))
@@ -73,7 +79,8 @@ def export_qif(store: RunStore, run_id: str, output: str, design_path: str | Non
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
 @click.option("--probe-radius", type=float, default=None,
-              help="Ball radius, mm (CSV only: a JSONL run carries its own).")
+              help="Ball radius, mm (CSV without a '# probe_radius' line; JSONL and QIF "
+                   "carry their own).")
 @click.option("--part", default=None, help="Serial number of the part (CSV only).")
 @click.option("--operator", default="", help="Operator (CSV only).")
 def import_(file: str, db: str, probe_radius: float | None, part: str | None,
@@ -90,9 +97,9 @@ def import_(file: str, db: str, probe_radius: float | None, part: str | None,
             except (ValueError, KeyError) as exc:  # BadInput too
                 raise BadInput(f"{path}: {exc}") from None
         elif path.suffix.lower() == ".csv":
-            if probe_radius is None or not 0 < probe_radius <= MAX_PROBE_RADIUS:
-                raise BadInput(f"{path}: a CSV import needs --probe-radius (mm, > 0 and at "
-                               f"most {MAX_PROBE_RADIUS:g}), got {probe_radius}")
+            if probe_radius is not None and not 0 < probe_radius <= MAX_PROBE_RADIUS:
+                raise BadInput(f"{path}: --probe-radius {probe_radius}: expected mm, > 0 and "
+                               f"at most {MAX_PROBE_RADIUS:g}")
             run_id = import_csv(store, path, probe_radius, operator,
                                 {"serial": part} if part else {})
         else:

@@ -46,10 +46,13 @@ def test_csv_export_import_export_is_identical(db, tmp_path, capsys):
     assert code == 0
     new_id = out.strip()
     cli(capsys, "export", new_id, "--db", str(path), "--format", "csv", "-o", str(again))
-    assert first.read_bytes() == again.read_bytes()
+    # the same file but for the run it names (the import is a new run)
+    assert first.read_text().replace(run_id, new_id) == again.read_text()
     rows = first.read_text().splitlines()
-    assert rows[0] == "line,index,x,y,z,nx,ny,nz,seq,tooth,flank"
-    assert len(rows) == 1 + 10 * 9
+    assert rows[:2] == ["# format,toothscan points CSV 1", f"# run_id,{run_id}"]
+    assert "# member,gear" in rows and "# probe_radius,1.0" in rows and "# units,mm" in rows
+    head = rows.index("line,index,x,y,z,nx,ny,nz,seq,tooth,flank,role")
+    assert len(rows) == head + 1 + 10 * 9
 
 
 def test_csv_export_reads_back_in_reconstruct(db, tmp_path, capsys):

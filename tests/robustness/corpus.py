@@ -328,20 +328,52 @@ CSV_CELLS: list[tuple[str, str, str]] = [  # column, label, value (in data row 3
     ("index", "text", "x"), ("seq", "huge", str(2**70)), ("seq", "negative", "-4"),
     ("tooth", "huge", "100000"), ("flank", "formula", "=HYPERLINK(\"x\")"),
     ("flank", "other", "left"), ("nx", "long", "5"), ("nx", "text", "?"),
+    ("role", "formula", "=1+1"), ("role", "other", "check"),
 ]
+CSV_HEADER_LINES = [  # (key, label, value) of a '# key,value' line
+    ("probe_radius", "text", "one"), ("probe_radius", "zero", "0"),
+    ("probe_radius", "huge", "1e9"), ("probe_radius", "nan", "nan"),
+    ("units", "inch", "in"), ("member", "other", "ring"), ("design_hash", "text", "xyz!"),
+    ("tooth", "negative", "-1"), ("flank", "other", "left"),
+]
+
+
+def _split(text: str) -> tuple[list[str], list[str]]:
+    """The '#' lines of a points CSV and the rest (column header first)."""
+    rows = text.splitlines()
+    k = next(i for i, r in enumerate(rows) if not r.startswith("#"))
+    return rows[:k], rows[k:]
 
 
 def _csv_with(column: str, value: str, command: str) -> Callable[[Env], Run]:
     def make(env: Env) -> Run:
-        rows = env.csv.read_text().splitlines()
+        meta, rows = _split(env.csv.read_text())
         header = rows[0].split(",")
         cells = rows[3].split(",")
         cells[header.index(column)] = value
         rows[3] = ",".join(cells)
         out = env.tmp / "points.csv"
-        out.write_text("\n".join(rows) + "\n")
+        out.write_text("\n".join(meta + rows) + "\n")
         return _csv_run(env, out, command, (f"{out}:",))
     return make
+
+
+def _csv_header_line(key: str, value: str, command: str) -> Callable[[Env], Run]:
+    def make(env: Env) -> Run:
+        meta, rows = _split(env.csv.read_text())
+        meta = [m for m in meta if not m.startswith(f"# {key},")] + [f"# {key},{value}"]
+        out = env.tmp / "points.csv"
+        out.write_text("\n".join(meta + rows) + "\n")
+        return _csv_run(env, out, command, (f"{out}:", f"# {key}"))
+    return make
+
+
+def _on_rows(fn: Callable[[list[str]], list[str]]) -> Callable[[str], str]:
+    """A transform of the column header and data rows that keeps the '#' lines."""
+    def transform(text: str) -> str:
+        meta, rows = _split(text)
+        return "\n".join(meta + fn(rows)) + "\n"
+    return transform
 
 
 def _csv_run(env: Env, out: Path, command: str, needles: tuple[str, ...]) -> Run:
@@ -364,31 +396,34 @@ def _csv_text(transform: Callable[[str], str | bytes], command: str) -> Callable
 
 
 def _normals_scaled(text: str, factor: float) -> str:
-    rows = [r.split(",") for r in text.splitlines()]
+    meta, lines = _split(text)
+    rows = [r.split(",") for r in lines]
     k = rows[0].index("nx")
     for r in rows[1:]:
         r[k:k + 3] = [repr(float(v) * factor) for v in r[k:k + 3]]
-    return "\n".join(",".join(r) for r in rows) + "\n"
+    return "\n".join(meta + [",".join(r) for r in rows]) + "\n"
 
 
 def csv_cases() -> Iterator[Case]:
     for command in ("import", "reconstruct"):
         for column, label, value in CSV_CELLS:
             yield Case(f"csv-{command}-{column}-{label}", _csv_with(column, value, command))
+        for key, label, value in CSV_HEADER_LINES:
+            yield Case(f"csv-{command}-header-{key}-{label}",
+                       _csv_header_line(key, value, command))
         texts: dict[str, Callable[[str], str | bytes]] = {
             "semicolons": lambda t: t.replace(",", ";"),
             "bom-semicolons": lambda t: "\ufeff" + t.replace(",", ";"),
             "tabs": lambda t: t.replace(",", "\t"), "utf16": lambda t: t.encode("utf-16"),
             "binary": lambda t: os.urandom(256) + b"\0" * 16, "empty": lambda t: "",
-            "header-only": lambda t: t.splitlines()[0] + "\n",
+            "header-only": _on_rows(lambda rows: rows[:1]),
             "missing-z": lambda t: t.replace(",z,", ",zz,", 1),
             "half-normals": lambda t: t.replace(",nz", ",n_z", 1),
             "short-row": lambda t: t + "1,2\n",
             "field-200k": lambda t: t + "0,0," + "1" * 200_000 + ",0,0\n",
             "nul": lambda t: t.replace("\n", "\0\n", 3),
-            "duplicate-rows": lambda t: t + "\n".join(t.splitlines()[1:3]) + "\n",
-            "lines-reversed": lambda t: "\n".join([t.splitlines()[0]]
-                                                  + t.splitlines()[:0:-1]) + "\n",
+            "duplicate-rows": _on_rows(lambda rows: rows + rows[1:3]),
+            "lines-reversed": _on_rows(lambda rows: rows[:1] + rows[:0:-1]),
             "normals-5": lambda t: _normals_scaled(t, 5.0),
             "normals-0": lambda t: _normals_scaled(t, 0.0),
         }
@@ -426,7 +461,7 @@ OPTIONS: list[tuple[str, list[str]]] = [
     ("import-radius-inf", ["import", "{csv}", "--db", "{db}", "--probe-radius", "inf"]),
     ("import-radius-negative", ["import", "{csv}", "--db", "{db}", "--probe-radius", "-1"]),
     ("import-radius-huge", ["import", "{csv}", "--db", "{db}", "--probe-radius", "1e9"]),
-    ("import-radius-missing", ["import", "{csv}", "--db", "{db}"]),
+    ("import-radius-not-the-files", ["import", "{csv}", "--db", "{db}", "--probe-radius", "2"]),
     ("reconstruct-radius-nan", ["reconstruct", "{csv}", "--probe-radius", "nan", "-o", "{tmp}/o"]),
     ("reconstruct-tolerance", ["reconstruct", "{csv}", "--probe-radius", "1", "--tolerance",
                                "-1", "-o", "{tmp}/o"]),

@@ -218,12 +218,13 @@ def test_item03_forged_jsonl_is_refused_before_anything_is_stored(good, exports,
 
 def test_item03_csv_import_refuses_normals_reconstruct_refuses(good, exports, tmp_path):
     rows = [r.split(",") for r in exports["csv"].read_text().splitlines()]
-    k = rows[0].index("nx")
-    rows[5][k:k + 3] = ["5", "0", "0"]
+    h = next(i for i, r in enumerate(rows) if r[0] == "line")  # after the '#' lines
+    k = rows[h].index("nx")
+    rows[h + 5][k:k + 3] = ["5", "0", "0"]
     bad = tmp_path / "n5.csv"
     bad.write_text("\n".join(",".join(r) for r in rows) + "\n")
     line = assert_refused(cli("import", str(bad), "--db", str(good.path), "--probe-radius",
-                              "1"), 2, f"{bad}:6:", "unit vector")
+                              "1"), 2, f"{bad}:{h + 6}:", "unit vector")
     same = assert_refused(cli("reconstruct", str(bad), "--probe-radius", "1", "-o",
                               str(tmp_path / "o")), 2)
     assert line == same
@@ -976,7 +977,7 @@ def test_item18_clear_messages(good, exports, design_path, tmp_path):
     semi.write_text("\ufeff" + text.replace(",", ";"))
     assert_refused(cli("import", str(semi), "--db", str(good.path), "--probe-radius", "1"), 2,
                    "separated by ';'")
-    rows = text.splitlines()
+    rows = [r for r in text.splitlines() if not r.startswith("#")]
     ids = tmp_path / "ids.csv"
     big = [2**53, 2**53 + 1]
     ids.write_text("\n".join([rows[0]] + [f"{big[int(r.split(',')[0]) % 2]},"
