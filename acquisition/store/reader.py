@@ -1,15 +1,14 @@
 """The store's reader: run summaries, one run in full, committed lines, and replay.
 
 Every listing is one query per table, whatever the number of runs; a run is shown as
-``interrupted`` when its status is ``running`` but the process of its last session is gone.
+``interrupted`` when its status is ``running`` but its writer is gone (the backend tells:
+SQLite by the host and process id of the last session, PostgreSQL by the writer's lock).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import socket
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -34,7 +33,7 @@ so that listing runs does not load it)."""
 _SUMMARIES = """
 SELECT r.id, r.run_id, r.created, r.operator, r.part, r.status, r.reason,
        (SELECT count(*) FROM lines l WHERE l.run = r.id),
-       coalesce(c.n_lines, 0), coalesce(c.n_samples, 0),
+       coalesce(c.n_lines, 0), CAST(coalesce(c.n_samples, 0) AS BIGINT),
        (SELECT count(*) FROM faults f WHERE f.run = r.id),
        s.host, s.pid
 FROM runs r
@@ -46,6 +45,16 @@ LEFT JOIN sessions s ON s.run = r.id
 ORDER BY r.created, r.id
 """
 
+# Per run: its status, number of sessions and the last ``ord`` of its documents.
+_STAMPS = """
+SELECT r.run_id, r.status, s.n, s.last_start, s.last_stop, a.last, f.last
+FROM runs r
+LEFT JOIN (SELECT run, count(*) AS n, max(ord) AS last_start, max(stop_ord) AS last_stop
+           FROM sessions GROUP BY run) s ON s.run = r.id
+LEFT JOIN (SELECT run, max(ord) AS last FROM attempts GROUP BY run) a ON a.run = r.id
+LEFT JOIN (SELECT run, max(ord) AS last FROM faults GROUP BY run) f ON f.run = r.id
+"""
+
 
 class StoreReader:
     """Read access to the runs of ``db``."""
@@ -54,8 +63,14 @@ class StoreReader:
         self.db = db
 
     @property
-    def path(self) -> Path:
+    def path(self) -> Path | str:
+        """The store's file (SQLite) or its URL without password (PostgreSQL)."""
         return self.db.path
+
+    @property
+    def name(self) -> str:
+        """The store as messages name it (never with a password)."""
+        return self.db.name
 
     def resolve(self, ref: str) -> str:
         """The run id that ``ref`` names exactly or as a unique prefix."""
@@ -67,8 +82,8 @@ class StoreReader:
         if len(ids) == 1:
             return ids[0]
         if not ids:
-            raise BadInput(f"{self.path}: no run {ref!r}")
-        raise BadInput(f"{self.path}: run {ref!r} is ambiguous ({', '.join(ids[:4])}, ...)")
+            raise BadInput(f"{self.name}: no run {ref!r}")
+        raise BadInput(f"{self.name}: run {ref!r} is ambiguous ({', '.join(ids[:4])}, ...)")
 
     def has_run(self, run_id: str) -> bool:
         return bool(self.db.query("SELECT 1 FROM runs WHERE run_id=?", (run_id,)))
@@ -76,7 +91,7 @@ class StoreReader:
     def _run_key(self, run_id: str) -> int:
         rows = self.db.query("SELECT id FROM runs WHERE run_id=?", (run_id,))
         if not rows:
-            raise BadInput(f"{self.path}: no run {run_id!r}")
+            raise BadInput(f"{self.name}: no run {run_id!r}")
         return rows[0][0]
 
     def status(self, run_id: str) -> str:
@@ -93,8 +108,22 @@ class StoreReader:
         where, args = ("WHERE r.run_id = ?", (run_id,)) if run_id is not None else ("", ())
         rows = self.db.query(_SUMMARIES.format(where=where), args)
         if run_id is not None and not rows:
-            raise BadInput(f"{self.path}: no run {run_id!r}")
-        return [_summary(row) for row in rows]
+            raise BadInput(f"{self.name}: no run {run_id!r}")
+        summaries = [_summary(row) for row in rows]
+        running = [(row[0], row[11], row[12]) for row, s in zip(rows, summaries, strict=True)
+                   if s["status"] == "running"]
+        gone = self.db.interrupted(running)
+        for row, summary in zip(rows, summaries, strict=True):
+            if row[0] in gone and summary["status"] == "running":
+                summary["status"] = "interrupted"
+        return summaries
+
+    def stamps(self) -> dict[str, str]:
+        """Per run id, what its record holds in a few numbers (status, sessions, last
+        document): it changes whenever the run does (a resumed session, a re-scanned line),
+        so a copy or a result made from a run can be checked for being up to date."""
+        return {run_id: f"{status}/{sessions}/{max(a or 0, b or 0, c or 0, d or 0)}"
+                for run_id, status, sessions, a, b, c, d in self.db.query(_STAMPS)}
 
     def run(self, run_id: str) -> dict[str, Any]:
         """Everything about one run except its samples: summary, plan, sessions, lines,
@@ -110,7 +139,7 @@ class StoreReader:
         return summary
 
     def _damaged(self, run_id: str, why: str) -> BadInput:
-        return BadInput(f"{self.path}: run {run_id} is damaged ({why[:200]})")
+        return BadInput(f"{self.name}: run {run_id} is damaged ({why[:200]})")
 
     def _details(self, run: int, summary: dict[str, Any]) -> None:
         (plan, design_hash, radius), = self.db.query(
@@ -285,7 +314,6 @@ def _summary(row: tuple) -> dict[str, Any]:
     except ValueError as exc:
         out.update(status="damaged", damaged=str(exc), reason=f"damaged: {exc}")
         return out
-    out["status"] = _shown_status(status, host, pid)
     return out
 
 
@@ -316,21 +344,3 @@ def _object(text: Any, what: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise ValueError(f"{what} {str(text)[:20]!r} is not a JSON object")
     return value
-
-
-def _shown_status(status: str, host: str | None, pid: int | None) -> str:
-    """'interrupted' for a 'running' run whose last session's process on this host is gone."""
-    if status == "running" and host == socket.gethostname() and pid is not None \
-            and not _alive(pid):
-        return "interrupted"
-    return status
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True

@@ -1,31 +1,33 @@
-"""The run store's database: schema, identification, and the stored form of a plan.
+"""The run store's database: the schema and its versions, the seam between the store and its
+SQL engines, and the stored form of a plan.
 
-One SQLite file holds many runs (docs/run-store.md). :class:`Database` opens or creates it,
-checks that it is a toothscan store of this schema version, and serializes access to its one
-connection; :func:`pack_plan` / :func:`unpack_plan` convert the plan column.
+The store's logic (:mod:`~toothscan.acquisition.store.writer`, ``reader``, ``copy``) is
+written once against :class:`Database`; a backend (:mod:`~toothscan.acquisition.store.sqlite`,
+the default, or :mod:`~toothscan.acquisition.store.postgres`, for a plant) supplies the
+connection, transactions, its SQL dialect of the one schema, and how it tells that a run's
+writer is gone (docs/run-store.md). :func:`pack_plan` / :func:`unpack_plan` convert the plan
+column.
 """
 
 from __future__ import annotations
 
 import base64
 import json
-import os
-import sqlite3
+import socket
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterable
+from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple, Protocol
 
 from toothscan.geometry.errors import BadInput
-from toothscan.geometry.files import protect, unprotect
 
-APPLICATION_ID = 0x54534331  # "TSC1"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""The schema version this toothscan reads and writes (the ``toothscan_schema`` table)."""
 
-SCHEMA = """
+BASE_SCHEMA = """
 CREATE TABLE runs (
     id INTEGER PRIMARY KEY,
     run_id TEXT NOT NULL UNIQUE,
@@ -104,6 +106,41 @@ CREATE TABLE faults (
 ) WITHOUT ROWID;
 """
 
+VERSIONS_AND_RESULTS = """
+CREATE TABLE toothscan_schema (
+    version INTEGER PRIMARY KEY,
+    applied REAL NOT NULL,
+    software TEXT NOT NULL,
+    note TEXT NOT NULL
+);
+CREATE TABLE results (
+    run INTEGER NOT NULL REFERENCES runs(id),
+    version TEXT NOT NULL,
+    stamp TEXT NOT NULL,
+    created REAL NOT NULL,
+    host TEXT NOT NULL,
+    parts TEXT NOT NULL,
+    PRIMARY KEY (run, version)
+) WITHOUT ROWID;
+"""
+
+
+class Migration(NamedTuple):
+    """One schema version: what it adds (neutral SQL, see :meth:`Database.ddl`)."""
+
+    version: int
+    note: str
+    sql: str
+
+
+MIGRATIONS = (
+    Migration(1, "runs, sessions, lines, targets, attempts, samples, faults", BASE_SCHEMA),
+    Migration(2, "schema version table; results of batch reprocessing", VERSIONS_AND_RESULTS),
+)
+"""Every schema version in order; a store of version v is upgraded by the ones after v."""
+
+TABLES = ("runs", "sessions", "lines", "targets", "attempts", "samples", "faults", "results")
+"""The tables of a run's record, parents first (``results`` hold derived data)."""
 
 BUSY_TIMEOUT_S = 5.0
 """SQLite's own wait for a lock held by another connection, per try."""
@@ -111,145 +148,174 @@ LOCK_TIMEOUT_S = 60.0
 """How long a writer keeps retrying to get the store's write lock before it gives up."""
 
 
-class Database:
-    """The store's SQLite connection (autocommit off by hand: ``BEGIN`` / ``commit``).
+class Cursor(Protocol):
+    def fetchone(self) -> Any: ...
+    def fetchall(self) -> list[Any]: ...
 
-    ``create`` makes the schema in an empty file; otherwise the file must be a toothscan store
-    of :data:`SCHEMA_VERSION`. Several processes may open one store: writes go through
-    :meth:`transaction` (``BEGIN IMMEDIATE``, retried while another writer holds the lock, up
-    to ``lock_timeout`` s), and two processes may race to create a new store. Every failure is
-    a :class:`BadInput` naming the file. While open, the file is refused as an output
-    (:func:`toothscan.geometry.files.protect`).
+
+class Connection(Protocol):
+    """What the store's logic uses inside a transaction: ``?`` placeholders in both
+    dialects, and a bulk insert of whole rows."""
+
+    def execute(self, sql: str, args: tuple = ()) -> Cursor: ...
+    def insert(self, table: str, n_columns: int, rows: Iterable[tuple]) -> None: ...
+
+
+class SchemaState(NamedTuple):
+    """What :meth:`Database.schema` found: the version (0: an empty database) and, from
+    version 2 on, the versions applied (version, time applied, toothscan version, note)."""
+
+    version: int
+    history: list[tuple[int, float, str, str]]
+
+
+class Database:
+    """The seam between the store's logic and one SQL engine (subclasses: the backends).
+
+    Opening identifies the store: an empty database is given the current schema when
+    ``create`` (two processes may race to do it), a toothscan store of another schema version
+    is a :class:`BadInput` saying which way it is off and what to do (unless
+    ``check_schema=False``, for ``toothscan db``), anything else is a :class:`BadInput`
+    naming the store. Every statement runs under :attr:`lock` (one connection per store,
+    shared by the threads of a process).
     """
 
-    def __init__(self, path: str | Path, create: bool = True,
-                 synchronous: str = "NORMAL", lock_timeout: float = LOCK_TIMEOUT_S) -> None:
-        self.path = Path(path)
-        if not create and not self.path.exists():
-            raise BadInput(f"{self.path}: no such run store")
-        if self.path.exists() and not self.path.is_file():
-            raise BadInput(f"{self.path}: is not a file, expected a run store")
-        if synchronous not in ("NORMAL", "FULL"):
-            raise ValueError(f"synchronous={synchronous!r}: expected 'NORMAL' or 'FULL'")
+    kind = ""
+    """``sqlite`` or ``postgresql``."""
+
+    def __init__(self, name: str, lock_timeout: float) -> None:
+        self.name = name
         self.lock = threading.RLock()
         self.lock_timeout = lock_timeout
         self.read_only = False
-        try:
-            self._open(create, synchronous)
-        except BadInput:
-            if os.access(self.path.parent, os.W_OK):
-                raise
-            if create:
-                raise BadInput(f"{self.path}: its directory cannot be written (a read-only file "
-                               "system?): a run cannot be recorded there") from None
-            self.read_only = True  # a store on read-only media: read it as it is
-            self._open(create, synchronous, "?mode=ro&immutable=1")
-        protect(self.path)
 
-    def _open(self, create: bool, synchronous: str, read_only: str = "") -> None:
-        with self.errors():
-            target = f"{self.path.resolve().as_uri()}{read_only}" if read_only else self.path
-            self.conn = sqlite3.connect(target, isolation_level=None, check_same_thread=False,
-                                        timeout=min(BUSY_TIMEOUT_S, self.lock_timeout),
-                                        uri=bool(read_only))
-        try:
-            with self.errors():
-                if not read_only:
-                    self._retry_busy(lambda: self.conn.execute("PRAGMA journal_mode=WAL"))
-                self._check_or_create(create)
-                if not read_only:
-                    self.conn.execute(f"PRAGMA synchronous={synchronous}")
-        except BadInput:
-            self.conn.close()
-            raise
+    # ---- what a backend supplies ---------------------------------------------------------
 
-    @contextmanager
-    def errors(self) -> Iterator[None]:
-        """SQLite failures as one-line BadInput naming the store."""
-        try:
-            yield
-        except sqlite3.DatabaseError as exc:
-            text = str(exc)
-            if "readonly" in text or "read-only" in text:
-                raise BadInput(f"{self.path}: the run store is read-only here: a run cannot be "
-                               f"recorded in it ({text})") from None
-            if "disk is full" in text or "disk I/O" in text:
-                raise BadInput(f"{self.path}: cannot write the run store ({text})") from None
-            raise BadInput(f"{self.path}: not a usable toothscan run store ({text})") from None
+    @property
+    def path(self) -> Path | str:
+        """The file of a SQLite store, the (password-free) URL of a server's."""
+        return self.name
 
-    def _retry_busy(self, fn: Callable[[], Any]) -> Any:
-        """``fn()``, retried while SQLite reports the database locked, up to lock_timeout."""
-        deadline = time.monotonic() + self.lock_timeout
-        while True:
-            try:
-                return fn()
-            except sqlite3.OperationalError as exc:
-                if not _busy(exc):
-                    raise
-                if time.monotonic() > deadline:
-                    raise BadInput(f"{self.path}: the run store stayed locked by another "
-                                   f"process for {self.lock_timeout:g} s") from None
-                time.sleep(0.05)
+    def errors(self) -> AbstractContextManager[None]:
+        """The engine's failures as one-line BadInput naming the store."""
+        raise NotImplementedError
 
-    @contextmanager
-    def transaction(self) -> Iterator[sqlite3.Connection]:
-        """A write transaction (``BEGIN IMMEDIATE``): committed when the block ends, rolled
-        back if it raises. Waits for another writer's lock (see :meth:`_retry_busy`)."""
-        with self.lock:
-            with self.errors():
-                self._retry_busy(lambda: self.conn.execute("BEGIN IMMEDIATE"))
-            try:
-                yield self.conn
-                with self.errors():
-                    self.conn.commit()
-            except BaseException:
-                if self.conn.in_transaction:
-                    self.conn.rollback()
-                raise
-
-    def check_writable(self) -> None:
-        """BadInput unless this process can write the store now (read-only file, read-only
-        file system, a lock held past the timeout)."""
-        with self.transaction() as conn, self.errors():
-            conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-
-    def _check_or_create(self, create: bool) -> None:
-        app_id = self.conn.execute("PRAGMA application_id").fetchone()[0]
-        n_tables = self.conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
-        if app_id == 0 and n_tables == 0 and create:
-            with self.transaction() as conn:  # another process may be creating it too
-                app_id = conn.execute("PRAGMA application_id").fetchone()[0]
-                n_tables = conn.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
-                if app_id == 0 and n_tables == 0:
-                    for statement in SCHEMA.split(";"):
-                        if statement.strip():
-                            conn.execute(statement)
-                    conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
-                    conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                    return
-        if app_id != APPLICATION_ID:
-            raise BadInput(f"{self.path}: not a toothscan run store (SQLite application id "
-                           f"{app_id:#x})")
-        version = self.conn.execute("PRAGMA user_version").fetchone()[0]
-        if version != SCHEMA_VERSION:
-            raise BadInput(f"{self.path}: run store schema version {version} is not supported "
-                           f"(expected {SCHEMA_VERSION})")
-        self.conn.execute("SELECT count(*) FROM runs").fetchone()
+    def transaction(self) -> AbstractContextManager[Connection]:
+        """A write transaction: committed when the block ends, rolled back if it raises."""
+        raise NotImplementedError
 
     def query(self, sql: str, args: tuple = ()) -> list[tuple]:
-        """All rows of one statement."""
-        with self.lock, self.errors():
-            return self._retry_busy(lambda: self.conn.execute(sql, args).fetchall())
+        """All rows of one statement (``?`` placeholders), outside any transaction."""
+        raise NotImplementedError
+
+    def check_writable(self) -> None:
+        """BadInput unless this process can write the store now."""
+        raise NotImplementedError
 
     def close(self) -> None:
-        with self.lock:
-            unprotect(self.path)
-            self.conn.close()
+        raise NotImplementedError
+
+    def ddl(self, sql: str) -> list[str]:
+        """The statements of a neutral schema text (SQLite's types; ``INTEGER`` is 64-bit,
+        ``REAL`` float64) in this engine's dialect."""
+        return [s.strip() for s in sql.split(";") if s.strip()]
+
+    def _read_schema(self, conn: Connection | None) -> SchemaState:
+        """The schema version of the store (0: empty); BadInput if it is not a toothscan
+        store. ``conn``: inside a transaction."""
+        raise NotImplementedError
+
+    def _lock_schema(self, conn: Connection) -> None:
+        """Keep other processes from creating or upgrading the schema until the transaction
+        ends."""
+
+    def _mark_version(self, conn: Connection, version: int) -> None:
+        """Engine-level marks of the schema version (SQLite's pragmas)."""
+
+    def interrupted(self, writers: list[tuple[int, str | None, int | None]]) -> set[int]:
+        """Of runs stored as ``running`` (key, host and pid of the last session): those
+        whose writer is gone."""
+        raise NotImplementedError
+
+    def claim_run(self, conn: Connection, run: int, run_id: str) -> None:
+        """Mark this process as the writer of run ``run`` (ValueError if another live
+        process writes it)."""
+
+    def release_run(self, run: int) -> None:
+        """This process writes run ``run`` no more."""
+
+    # ---- identification, creation and upgrade (the same on every engine) -----------------
+
+    def _open_schema(self, create: bool, check_schema: bool) -> None:
+        found = self._read_schema(None)
+        if found.version == 0 and create and not self.read_only:
+            with self.transaction() as conn:  # another process may be creating it too
+                self._lock_schema(conn)
+                if self._read_schema(conn).version == 0:
+                    self._migrate(conn, 0)
+            found = self._read_schema(None)
+        if check_schema:
+            self.require_current(found.version)
+
+    def require_current(self, version: int) -> None:
+        """BadInput unless ``version`` is the schema version this toothscan writes."""
+        upgrade = f"`toothscan db upgrade --db {self.name}` upgrades it"
+        if version == 0:
+            raise BadInput(f"{self.name}: an empty database, not a toothscan run store yet "
+                           f"(`toothscan db init --db {self.name}` makes one)")
+        if version < SCHEMA_VERSION:
+            raise BadInput(f"{self.name}: run store schema version {version} is older than "
+                           f"this toothscan's ({SCHEMA_VERSION}): {upgrade}")
+        if version > SCHEMA_VERSION:
+            raise BadInput(f"{self.name}: run store schema version {version} is newer than "
+                           f"this toothscan supports ({SCHEMA_VERSION}): use a newer toothscan")
+
+    def schema(self) -> SchemaState:
+        """The store's schema version and history."""
+        return self._read_schema(None)
+
+    def upgrade(self) -> tuple[int, int]:
+        """Bring the schema to :data:`SCHEMA_VERSION` (an empty database gets the whole
+        schema) in one transaction: all of it or, on any failure, none. Returns (from, to)."""
+        with self.transaction() as conn:
+            self._lock_schema(conn)
+            before = self._read_schema(conn).version
+            if before > SCHEMA_VERSION:
+                self.require_current(before)
+            self._migrate(conn, before)
+        return before, max(before, SCHEMA_VERSION)
+
+    def _migrate(self, conn: Connection, version: int) -> None:
+        """Apply every migration after ``version`` inside the caller's transaction."""
+        applied = [step for step in MIGRATIONS if step.version > version]
+        for step in applied:
+            for statement in self.ddl(step.sql):
+                conn.execute(statement)
+            self._mark_version(conn, step.version)
+        if applied and applied[-1].version >= 2:  # the version table exists from 2 on
+            software = _software_version()
+            for step in applied:
+                conn.execute("INSERT INTO toothscan_schema VALUES (?,?,?,?)",
+                             (step.version, time.time(), software, step.note))
 
 
-def _busy(exc: sqlite3.OperationalError) -> bool:
-    text = str(exc).lower()
-    return "locked" in text or "busy" in text
+def _software_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("toothscan")
+    except PackageNotFoundError:  # running from a source tree
+        return "unknown"
+
+
+def this_host() -> str:
+    """This machine's name, as sessions record it."""
+    return socket.gethostname()
+
+
+def one_line(text: object) -> str:
+    """An engine's message on one line (libpq's span several)."""
+    return " ".join(str(text).split())
 
 
 _PACKED = ("point", "normal", "probe_centre", "face", "profile")

@@ -23,11 +23,9 @@ from typing import TYPE_CHECKING, Any
 
 from toothscan.acquisition.checks import PlannedLine, RunChecks, check_document
 from toothscan.acquisition.documents import DocumentRouter, samples_arrays
-from toothscan.acquisition.store.schema import Database, pack_plan
+from toothscan.acquisition.store.schema import Connection, Database, pack_plan
 
 if TYPE_CHECKING:
-    import sqlite3
-
     import numpy as np
 
 CHECKPOINTS = ("start", "line_end", "stop")
@@ -66,7 +64,9 @@ class StoreWriter(DocumentRouter):
         self._checks: dict[str, RunChecks] = {}
         self._pending: list[tuple[str, Any]] = []
         self._deferred = False
-        self._conn: sqlite3.Connection | None = None
+        self._conn: Connection | None = None
+        self._claimed: set[int] = set()
+        self._stopped: list[int] = []
 
     def __call__(self, name: str, doc: dict[str, Any]) -> None:
         check_document(name, doc)
@@ -116,6 +116,7 @@ class StoreWriter(DocumentRouter):
                 return
             state = (dict(self._keys), dict(self._ord), dict(self._session),
                      {run: replace(cur) for run, cur in self._open.items()})
+            claimed = set(self._claimed)
             try:
                 with self.db.transaction() as conn, self.db.errors():
                     self._conn = conn
@@ -128,17 +129,30 @@ class StoreWriter(DocumentRouter):
                             super().__call__(name, doc)
             except BaseException:
                 self._keys, self._ord, self._session, self._open = state
+                self._release(self._claimed - claimed)
+                self._claimed = claimed
                 raise
             finally:
                 self._conn = None
+                self._stopped, stopped = [], self._stopped
             self._pending.clear()
+            self._release(set(stopped) & self._claimed)
+
+    def _release(self, runs: set[int]) -> None:
+        """This writer writes ``runs`` no more (another process may resume them)."""
+        for run in runs:
+            self._claimed.discard(run)
+            self.db.release_run(run)
 
     def close(self) -> None:
         """Write what was received (an attempt in flight becomes 'interrupted')."""
         with self.db.lock:
             if self._pending:
                 self._pending += [("close", run_id) for run_id in self._checks]
-            self.flush()
+            try:
+                self.flush()
+            finally:
+                self._release(set(self._claimed))
 
     @contextmanager
     def deferred(self) -> Iterator[None]:
@@ -190,6 +204,9 @@ class StoreWriter(DocumentRouter):
             run, session = self._resumed_run(doc["run_id"], *row)
         self._keys[doc["run_id"]] = run
         self._session[run] = session
+        if run not in self._claimed:
+            self.db.claim_run(self._conn, run, doc["run_id"])  # type: ignore[arg-type]
+            self._claimed.add(run)
         self._sql("INSERT INTO sessions (run, session, ord, started, instrument, host, pid)"
                   " VALUES (?,?,?,?,?,?,?)",
                   (run, session, self._next_ord(run), doc["time"], json.dumps(doc["instrument"]),
@@ -199,10 +216,10 @@ class StoreWriter(DocumentRouter):
         plan = doc["plan"]
         run = self._sql(
             "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius, operator,"
-            " part, status) VALUES (?,?,?,?,?,?,?, 'running')",
+            " part, status) VALUES (?,?,?,?,?,?,?, 'running') RETURNING id",
             (doc["run_id"], doc["time"], None if plan is None else pack_plan(plan),
              doc["design_hash"], doc["probe_radius"], doc["operator"], json.dumps(doc["part"])),
-        ).lastrowid
+        ).fetchone()[0]
         if plan is not None:
             self._declare(run, plan_lines(plan))
         self._ord[run] = 0
@@ -222,18 +239,16 @@ class StoreWriter(DocumentRouter):
         return run, session
 
     def _declare(self, run: int, lines: list[StoredLine]) -> None:
-        self._conn.executemany(  # type: ignore[union-attr]
-            "INSERT INTO lines VALUES (?,?,?,?,?,?)",
-            [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets)
-             for pos, li in enumerate(lines)])
+        assert self._conn is not None, "documents are written by flush()"
+        self._conn.insert("lines", 6, [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets)
+                                       for pos, li in enumerate(lines)])
         import numpy as np
 
         for li in lines:
             if li.normals is not None:
-                self._conn.executemany(  # type: ignore[union-attr]
-                    "INSERT INTO targets VALUES (?,?,?,?,?,?)",
-                    zip(repeat(run), repeat(li.line_id), range(len(li.normals)),
-                        *np.asarray(li.normals, dtype=float).T.tolist(), strict=False))
+                self._conn.insert("targets", 6, zip(
+                    repeat(run), repeat(li.line_id), range(len(li.normals)),
+                    *np.asarray(li.normals, dtype=float).T.tolist(), strict=False))
 
     def on_line_start(self, doc: dict[str, Any]) -> None:
         run = self._key(doc["run_id"])
@@ -255,10 +270,9 @@ class StoreWriter(DocumentRouter):
     def on_samples(self, doc: dict[str, Any]) -> None:
         run, cur = self._current(doc)
         seq, index, xyz = samples_arrays(doc)
-        self._conn.executemany(  # type: ignore[union-attr]
-            "INSERT INTO samples VALUES (?,?,?,?,?,?,?,?)",
-            zip(repeat(run), repeat(cur.line_id), repeat(cur.attempt), index.tolist(),
-                seq.tolist(), *xyz.T.tolist(), strict=False))
+        self._conn.insert(  # type: ignore[union-attr]
+            "samples", 8, zip(repeat(run), repeat(cur.line_id), repeat(cur.attempt),
+                              index.tolist(), seq.tolist(), *xyz.T.tolist(), strict=False))
         cur.count += len(seq)
 
     def on_line_end(self, doc: dict[str, Any]) -> None:
@@ -285,6 +299,7 @@ class StoreWriter(DocumentRouter):
                    doc["n_lines"], doc["n_samples"], run, self._session[run]))
         self._sql("UPDATE runs SET status=?, reason=? WHERE id=?",
                   (doc["exit_status"], doc["reason"], run))
+        self._stopped.append(run)
 
     def _close_open(self, run: int | str) -> None:
         if isinstance(run, str):  # a run id (from close)
