@@ -22,10 +22,18 @@ Subscriber = Callable[[str, dict[str, Any]], None]
 EXIT_STATUSES = ("success", "abort", "fail")
 
 
+RUN_ID_RANDOM_BYTES = 6
+"""Random bytes after the time in a run id: 48 bits, so that the runs a plant's instruments
+start in the same second never share an id (for 10,000 runs a day the chance of one clash
+in a year is about 1e-9; the store's unique key refuses one anyway). Ids of toothscan before
+the plant store had 2 bytes (4 hex digits) and stay valid."""
+
+
 def new_run_id(now: float | None = None) -> str:
-    """A sortable, unique run id: UTC time of the start plus 4 random hex digits."""
+    """A sortable, unique run id: UTC time of the start plus 12 random hex digits
+    (``YYYYMMDDTHHMMSS-xxxxxxxxxxxx``)."""
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(time.time() if now is None else now))
-    return f"{stamp}-{secrets.token_hex(2)}"
+    return f"{stamp}-{secrets.token_hex(RUN_ID_RANDOM_BYTES)}"
 
 
 def to_jsonable(doc: dict[str, Any]) -> dict[str, Any]:

@@ -34,6 +34,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("demo", "demo", "The whole job on the embedded defaults, end to end."),
     ("report", "report", "Rebuild a stored run offline and write its report (and verdict)."),
     ("correct", "correct", "Corrective machine settings from a run's form deviation."),
+    ("db", "db", "The run store's schema: create it, upgrade it, show its version."),
+    ("sync", "sync", "Copy a machine's runs into another store (the plant's)."),
 ]
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,3 +23,35 @@ def hypoid() -> Design:
 def spiral() -> Design:
     """The 38 x 51 spiral bevel set (both members generated)."""
     return load_design(EXAMPLES / "spiral-bevel-38x51.toml")
+
+
+# ---- run stores: SQLite and a throwaway PostgreSQL server --------------------------------
+
+@pytest.fixture(scope="session")
+def pg_cluster():
+    """A PostgreSQL server for the session (tests/pgcluster.py); skipped, with the reason,
+    only where no server can be started (no binaries, no psycopg)."""
+    from tests import pgcluster
+
+    reason = pgcluster.why_not()
+    if reason is not None:
+        pytest.skip(reason)
+    cluster = pgcluster.start_cluster()
+    yield cluster
+    cluster.stop()
+
+
+@pytest.fixture
+def pg_url(pg_cluster) -> Iterator[str]:
+    """The URL of a new empty database on the session's server (dropped afterwards)."""
+    name = pg_cluster.create_database()
+    yield pg_cluster.url(name)
+    pg_cluster.drop_database(name)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_target(request, tmp_path) -> str:
+    """A new run store of each backend: a SQLite file path, or a PostgreSQL URL."""
+    if request.param == "sqlite":
+        return str(tmp_path / "runs.db")
+    return request.getfixturevalue("pg_url")

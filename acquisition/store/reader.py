@@ -35,7 +35,7 @@ SELECT r.id, r.run_id, r.created, r.operator, r.part, r.status, r.reason,
        (SELECT count(*) FROM lines l WHERE l.run = r.id),
        coalesce(c.n_lines, 0), CAST(coalesce(c.n_samples, 0) AS BIGINT),
        (SELECT count(*) FROM faults f WHERE f.run = r.id),
-       s.host, s.pid
+       s.host, s.pid, r.design_hash
 FROM runs r
 LEFT JOIN (SELECT run, count(*) AS n_lines, sum(n_samples) AS n_samples FROM attempts
            WHERE status = 'committed' GROUP BY run) c ON c.run = r.id
@@ -53,6 +53,7 @@ LEFT JOIN (SELECT run, count(*) AS n, max(ord) AS last_start, max(stop_ord) AS l
            FROM sessions GROUP BY run) s ON s.run = r.id
 LEFT JOIN (SELECT run, max(ord) AS last FROM attempts GROUP BY run) a ON a.run = r.id
 LEFT JOIN (SELECT run, max(ord) AS last FROM faults GROUP BY run) f ON f.run = r.id
+{where}
 """
 
 
@@ -118,12 +119,14 @@ class StoreReader:
                 summary["status"] = "interrupted"
         return summaries
 
-    def stamps(self) -> dict[str, str]:
+    def stamps(self, run_id: str | None = None) -> dict[str, str]:
         """Per run id, what its record holds in a few numbers (status, sessions, last
         document): it changes whenever the run does (a resumed session, a re-scanned line),
         so a copy or a result made from a run can be checked for being up to date."""
         return {run_id: f"{status}/{sessions}/{max(a or 0, b or 0, c or 0, d or 0)}"
-                for run_id, status, sessions, a, b, c, d in self.db.query(_STAMPS)}
+                for run_id, status, sessions, a, b, c, d in self.db.query(
+                    _STAMPS.format(where="" if run_id is None else "WHERE r.run_id = ?"),
+                    () if run_id is None else (run_id,))}
 
     def run(self, run_id: str) -> dict[str, Any]:
         """Everything about one run except its samples: summary, plan, sessions, lines,
@@ -299,8 +302,9 @@ def _summary(row: tuple) -> dict[str, Any]:
     """The summary of one run from its row of the listing; 'damaged' (with the reason) when
     the row does not make sense."""
     (_, rid, created, operator, part, status, reason, planned, lines, samples, faults, host,
-     pid) = row
+     pid, design_hash) = row
     out = {"run_id": str(rid), "created": None, "operator": "", "part": {}, "status": status,
+           "design_hash": design_hash if isinstance(design_hash, str) else "",
            "reason": reason if isinstance(reason, str) else "", "n_lines_planned": planned,
            "n_lines": lines, "n_samples": samples, "n_faults": faults}
     try:

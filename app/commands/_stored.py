@@ -1,4 +1,5 @@
-"""Options shared by the commands that rebuild a stored run (reprocess, report)."""
+"""Options shared by the commands that use a run store (``--db``) and by those that rebuild a
+stored run (reprocess, report)."""
 
 from __future__ import annotations
 
@@ -7,13 +8,21 @@ from typing import Any
 
 import click
 
+DB_HELP = "Run store: a SQLite file, or postgresql://USER@HOST:PORT/DBNAME (docs/plant.md)."
+
+
+def db_option(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """``--db FILE|URL``: the run store (a SQLite file or a PostgreSQL URL; RunStore opens
+    either)."""
+    return click.option("--db", required=options.pop("required", True), metavar="FILE|URL",
+                        help=options.pop("help", DB_HELP), **options)
+
 
 def stored_run_options(command: Callable[..., Any]) -> Callable[..., Any]:
     """RUN, --db, -o, --design, --tooth, --flank."""
     for option in reversed([
         click.argument("run"),
-        click.option("--db", required=True, type=click.Path(dir_okay=False),
-                     help="Run store (SQLite)."),
+        db_option(),
         click.option("-o", "--output", required=True, type=click.Path(file_okay=False),
                      help="Output directory."),
         click.option("--design", "design_path", type=click.Path(dir_okay=False), default=None,

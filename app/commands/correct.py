@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from toothscan.acquisition.store import RunStore
+from toothscan.commands._stored import db_option
 from toothscan.geometry.errors import BadInput
 
 
@@ -21,7 +22,7 @@ def _names(text: str | None, option: str) -> list[str]:
 
 @click.command()
 @click.argument("run")
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 @click.option("--design", "design_path", type=click.Path(dir_okay=False), default=None,
               help="Design file of the run (default: the shipped example with the run's "
                    "design hash).")
@@ -44,7 +45,8 @@ def correct(run: str, db: str, design_path: str | None, member: str | None, flan
     with RunStore(db, create=False) as store:
         rc = correct_run(store, run, design_path, member, flank,
                          _names(variables, "--variables") or None, _names(free, "--free"))
-    files = write_correction(rc, output, f"{db}")
+        source = store.name  # a URL without its password
+    files = write_correction(rc, output, source)
     corr = rc.correction
     for e in corr.estimates:
         u = e.unknown

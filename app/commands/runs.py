@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from toothscan.acquisition.store import RunStore
+from toothscan.commands._stored import db_option
 
 
 def _when(t: float | None) -> str:
@@ -17,7 +18,7 @@ def _when(t: float | None) -> str:
 
 
 @click.command()
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 def runs(db: str) -> None:
     """List the runs of a store."""
     with RunStore(db, create=False) as store:
@@ -33,7 +34,7 @@ def runs(db: str) -> None:
 
 @click.command()
 @click.argument("run")
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 @click.option("--json", "as_json", is_flag=True, help="Print everything as JSON.")
 def show(run: str, db: str, as_json: bool) -> None:
     """Show one run: summary, sessions, lines and faults."""

@@ -9,6 +9,7 @@ import click
 from toothscan.acquisition.engine import RunResult
 from toothscan.acquisition.resume import ResumeState
 from toothscan.acquisition.store import RunStore
+from toothscan.commands._stored import db_option
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.files import check_output
 from toothscan.geometry.plan import ScanPlan
@@ -23,7 +24,7 @@ EXIT_CODES = {"success": 0, "fail": 1, "abort": 130}
               help="Scan plan (JSON).")
 @click.option("--instrument", "url", required=True,
               help="Instrument URL, e.g. sim://?scenario=severe or modbus+tcp://host:5020.")
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 @click.option("--part", default=None, help="Serial number of the part.")
 @click.option("--tooth", type=int, default=None, help="Scan only this tooth.")
 @click.option("--operator", default="", help="Who runs the scan.")
@@ -51,7 +52,7 @@ def scan(plan_path: str, url: str, db: str, part: str | None, tooth: int | None,
 @click.command()
 @click.argument("run")
 @click.option("--instrument", "url", required=True, help="Instrument URL.")
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 @click.option("--jsonl", type=click.Path(dir_okay=False), default=None,
               help="Append this session's documents to a JSONL file.")
 def resume(run: str, url: str, db: str, jsonl: str | None) -> None:
@@ -68,7 +69,7 @@ def resume(run: str, url: str, db: str, jsonl: str | None) -> None:
             check_output(jsonl, "JSONL file")
         if info["plan"] is None:
             raise BadInput(f"run {run_id} was imported without a plan: it cannot be resumed")
-        plan = ScanPlan.from_dict(info["plan"], where=f"{db}:{run_id}.plan")
+        plan = ScanPlan.from_dict(info["plan"], where=f"{store.name}:{run_id}.plan")
         state = ResumeState.from_attempts(info["attempts"])
         instrument = connect_instrument(url)
         try:

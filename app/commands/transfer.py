@@ -9,6 +9,7 @@ import click
 
 from toothscan.acquisition.jsonl import read_jsonl, write_jsonl
 from toothscan.acquisition.store import RunStore
+from toothscan.commands._stored import db_option
 from toothscan.commands._verdict import needs_nominal, report_settings
 from toothscan.csv_runs import export_csv, import_csv
 from toothscan.geometry.errors import BadInput
@@ -21,7 +22,7 @@ if TYPE_CHECKING:
 
 @click.command()
 @click.argument("run")
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 @click.option("--format", "fmt", type=click.Choice(["csv", "jsonl", "qif"]), required=True)
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False))
 @click.option("--tooth", type=int, default=None,
@@ -71,7 +72,7 @@ def export_qif(store: RunStore, run_id: str, output: str, design_path: str | Non
 
 @click.command(name="import")
 @click.argument("file", type=click.Path(dir_okay=False))
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 @click.option("--probe-radius", type=float, default=None,
               help="Ball radius, mm (CSV only: a JSONL run carries its own).")
 @click.option("--part", default=None, help="Serial number of the part (CSV only).")
