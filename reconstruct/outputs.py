@@ -32,9 +32,15 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def json_text(data: Any) -> str:
+    """``data`` as the JSON text of the data files (numpy arrays and scalars as lists and
+    numbers, one-space indent, a final newline)."""
+    return json.dumps(_jsonable(data), indent=1) + "\n"
+
+
 def write_json(path: Path, data: Any) -> None:
     """Write ``data`` as JSON, atomically."""
-    write_text(path, json.dumps(_jsonable(data), indent=1) + "\n", path.name)
+    write_text(path, json_text(data), path.name)
 
 
 def write_outputs(result: Result, out_dir: str | Path, step: bool = False) -> dict[str, Path]:

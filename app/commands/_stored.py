@@ -18,19 +18,27 @@ def db_option(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., An
                         help=options.pop("help", DB_HELP), **options)
 
 
-def stored_run_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """RUN, --db, -o, --design, --tooth, --flank."""
-    for option in reversed([
-        click.argument("run"),
-        db_option(),
-        click.option("-o", "--output", required=True, type=click.Path(file_okay=False),
-                     help="Output directory."),
-        click.option("--design", "design_path", type=click.Path(dir_okay=False), default=None,
-                     help="Design file of the run (default: the shipped example with the run's "
-                          "design hash, if any): deviations and segmentation against nominal."),
-        click.option("--tooth", type=int, default=None, help="The tooth (if several)."),
-        click.option("--flank", type=click.Choice(["concave", "convex"]), default=None,
-                     help="The flank (if both)."),
-    ]):
-        command = option(command)
-    return command
+def stored_run_options(command: Callable[..., Any] | None = None, *,
+                       optional_run: bool = False) -> Any:
+    """RUN, --db, -o, --design, --tooth, --flank (``optional_run``: RUN may be left out, for
+    ``reprocess --all``)."""
+    def decorate(command: Callable[..., Any]) -> Callable[..., Any]:
+        for option in reversed([
+            click.argument("run", required=not optional_run),
+            db_option(),
+            click.option("-o", "--output", required=True, type=click.Path(file_okay=False),
+                         help="Output directory."),
+            click.option("--design", "design_path", type=click.Path(dir_okay=False),
+                         default=None,
+                         help="Design file of the run (default: the shipped example with the "
+                              "run's design hash, if any): deviations and segmentation "
+                              "against nominal." + (" With --all: a design file or a "
+                                                    "shipped example's name; only its runs."
+                                                    if optional_run else "")),
+            click.option("--tooth", type=int, default=None, help="The tooth (if several)."),
+            click.option("--flank", type=click.Choice(["concave", "convex"]), default=None,
+                         help="The flank (if both)."),
+        ]):
+            command = option(command)
+        return command
+    return decorate if command is None else decorate(command)
