@@ -132,6 +132,9 @@ def header(page: Page) -> str:
                  ["scan", _e(f"{part0.result.scan.n_lines} lines, "
                              f"{len(part0.result.scan.centres)} points")]]
     rows.append(["flanks", _e("; ".join(p.label for p in page.parts))])
+    note = part0.result.summary.get("reference_note")
+    if note:
+        rows.append(["reference", f"<b>{_e(note)}</b>"])
     tol = page.settings.tolerance
     rows.append(["tolerance", _e(f"{tol.name} (file {_file_name(tol.source)}, sha256 "
                                  f"{tol.sha256[:16]})") if tol else "none given"])

@@ -79,6 +79,10 @@ BAND_SAMPLE = 20000  # points at most at which the summary's band figures are ta
 OUTSIDE_FRACTION = 0.01  # validation points further beyond the mesh boundary (x median edge)
 
 
+BEST_FIT_NOTE = ("no nominal design: deviations, form terms and wear are against a best-fit "
+                 "surface and not comparable with runs against the nominal")
+"""What the output, summary (``reference_note``) and report say of a run without design."""
+
 @dataclass
 class Options:
     """Choices of the pipeline. Lengths in mm.
@@ -484,6 +488,7 @@ def build_surface(
         "form_fit": {"method": form_fit.method, "points": int(form_fit.unworn.sum()),
                      "iterations": form_fit.iterations},
         "reference": dev.reference,
+        "reference_note": "" if dev.reference == "nominal" else BEST_FIT_NOTE,
         "control_net": list(model.shape),
         "parametrization": "nominal" if nominal_uv else "chord",
         "time_compensation_s": t_comp,
