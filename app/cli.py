@@ -36,6 +36,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("correct", "correct", "Corrective machine settings from a run's form deviation."),
     ("db", "db", "The run store's schema: create it, upgrade it, show its version."),
     ("sync", "sync", "Copy a machine's runs into another store (the plant's)."),
+    ("compare", "compare", "Difference of two runs of one design, or of a run and a master."),
 ]
 
 

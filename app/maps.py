@@ -195,3 +195,24 @@ def flank_maps(result: Result, field: SurfaceField, topo: Topography, out: Path,
         files["errors_map"] = out / "errors.svg"
         write_text(files["errors_map"], errors_chart(result), "errors chart")
     return files
+
+
+def difference_map(x: np.ndarray, y: np.ndarray, values: np.ndarray, grid_x: np.ndarray,
+                   grid_y: np.ndarray, grid_um: np.ndarray, scale: float, title: str) -> str:
+    """A difference of two runs (``values`` (len(y), len(x)) µm on axes mm, NaN not measured
+    in both) on a fixed ± ``scale`` µm, with the grid's values printed at their points."""
+    frame = Frame(float(x[0]), float(x[-1]), float(y[0]), float(y[-1]), w=MAP[0], h=MAP[1])
+    body = raster(values, -scale, scale, frame)
+    gx, gy = np.meshgrid(grid_x, grid_y)
+    sx, sy = frame.px(gx.ravel(), gy.ravel())
+    for a, b, v in zip(sx, sy, grid_um.ravel(), strict=True):
+        text = "—" if not np.isfinite(v) else plain(v, ".1f")
+        body += (f'<circle cx="{a:.1f}" cy="{b:.1f}" r="1.8" fill="black"/><text x="{a:.1f}" '
+                 f'y="{b - 4:.1f}" text-anchor="middle" font-family="sans-serif" '
+                 f'font-size="10">{text}</text>')
+    body += frame.axes(*AXES, title)
+    x_bar = frame.x0 + frame.w + 10
+    body += colour_bar(-scale, scale, "µm, B − A (< 0: B lost material)", x_bar, frame)
+    body += _legend(frame, [f"colour scale fixed at ± {scale:g} µm",
+                            "blank: not measured in both runs"])
+    return document(body, x_bar + 72, frame.y0 + frame.h + MARGIN[3] + LEGEND_H)
