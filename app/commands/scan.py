@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import sys
+from contextlib import ExitStack
+from typing import Any
 
 import click
 
@@ -14,9 +16,60 @@ from toothscan.geometry.errors import BadInput
 from toothscan.geometry.files import check_output
 from toothscan.geometry.plan import ScanPlan
 from toothscan.instruments import connect_instrument
+from toothscan.progress import PlainProgress
 from toothscan.run import run_scan, select_tooth
 
 EXIT_CODES = {"success": 0, "fail": 1, "abort": 130}
+
+
+def progress_options(command: Any) -> Any:
+    """--quiet, --verbose, --log FILE."""
+    for option in reversed([
+        click.option("-q", "--quiet", is_flag=True,
+                     help="No progress: only the run id and the summary."),
+        click.option("-v", "--verbose", is_flag=True,
+                     help="A plain line per scan line (also on a terminal), each fault and "
+                          "re-scan."),
+        click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None,
+                     help="Append the progress lines, faults and the summary to this file."),
+    ]):
+        command = option(command)
+    return command
+
+
+class Output:
+    """Where a scan's progress goes: the bar on a terminal's stderr, plain lines on stdout
+    when it is not a terminal (or with --verbose), and a --log file; the run id first on
+    stdout as soon as the run starts."""
+
+    def __init__(self, stack: ExitStack, quiet: bool, verbose: bool, log_path: str | None,
+                 done_lines: int = 0) -> None:
+        self.log = None
+        if log_path is not None:
+            check_output(log_path, "log file")
+            self.log = stack.enter_context(open(log_path, "a", encoding="utf-8"))
+        plain = not quiet and (verbose or not sys.stdout.isatty())
+        self.bar = not quiet and not plain
+        self.subscribers: list[Any] = [self._announce]
+        if plain:
+            self.subscribers.append(PlainProgress(sys.stdout, done_lines, verbose))
+        if self.log is not None:
+            self.subscribers.append(PlainProgress(self.log, done_lines, verbose=True))
+
+    def _announce(self, name: str, doc: dict[str, Any]) -> None:
+        if name == "start":
+            click.echo(doc["run_id"])
+            if self.log is not None:
+                self.log.write(f"run {doc['run_id']} started\n")
+                self.log.flush()
+
+    def finish(self, result: RunResult) -> None:
+        text = summary_line(result)
+        if self.log is not None:
+            self.log.write(f"run {result.run_id}: {text}\n")
+            self.log.flush()
+        click.echo(text)
+        sys.exit(EXIT_CODES[result.exit_status])
 
 
 @click.command()
@@ -30,23 +83,26 @@ EXIT_CODES = {"success": 0, "fail": 1, "abort": 130}
 @click.option("--operator", default="", help="Who runs the scan.")
 @click.option("--jsonl", type=click.Path(dir_okay=False), default=None,
               help="Also write the document stream to this JSONL file.")
+@progress_options
 def scan(plan_path: str, url: str, db: str, part: str | None, tooth: int | None, operator: str,
-         jsonl: str | None) -> None:
-    """Scan a plan on an instrument; prints the run id and a summary."""
+         jsonl: str | None, quiet: bool, verbose: bool, log_path: str | None) -> None:
+    """Scan a plan on an instrument; prints the run id, progress and a summary."""
     plan = ScanPlan.load(plan_path)
     if tooth is not None:
         plan = select_tooth(plan, tooth)
-    with RunStore(db) as store:
+    with RunStore(db) as store, ExitStack() as stack:
         store.check_writable()
         if jsonl is not None:
             check_output(jsonl, "JSONL file")
+        out = Output(stack, quiet, verbose, log_path)
         instrument = connect_instrument(url)
         try:
             result = run_scan(plan, instrument, store, jsonl=jsonl, operator=operator,
-                              part={"serial": part} if part else {})
+                              part={"serial": part} if part else {}, progress=out.bar,
+                              subscribers=out.subscribers)
         finally:
             instrument.close()
-    _finish(result)
+        out.finish(result)
 
 
 @click.command()
@@ -55,7 +111,9 @@ def scan(plan_path: str, url: str, db: str, part: str | None, tooth: int | None,
 @db_option()
 @click.option("--jsonl", type=click.Path(dir_okay=False), default=None,
               help="Append this session's documents to a JSONL file.")
-def resume(run: str, url: str, db: str, jsonl: str | None) -> None:
+@progress_options
+def resume(run: str, url: str, db: str, jsonl: str | None, quiet: bool, verbose: bool,
+           log_path: str | None) -> None:
     """Continue an interrupted, aborted or failed run from its last committed line."""
     with RunStore(db, create=False) as store:
         run_id = store.resolve(run)
@@ -71,18 +129,20 @@ def resume(run: str, url: str, db: str, jsonl: str | None) -> None:
             raise BadInput(f"run {run_id} was imported without a plan: it cannot be resumed")
         plan = ScanPlan.from_dict(info["plan"], where=f"{store.name}:{run_id}.plan")
         state = ResumeState.from_attempts(info["attempts"])
-        instrument = connect_instrument(url)
-        try:
-            result = run_scan(plan, instrument, store, jsonl=jsonl, operator=info["operator"],
-                              part=info["part"], run_id=run_id, resume=state)
-        finally:
-            instrument.close()
-    _finish(result)
+        with ExitStack() as stack:
+            out = Output(stack, quiet, verbose, log_path, len(state.done))
+            instrument = connect_instrument(url)
+            try:
+                result = run_scan(plan, instrument, store, jsonl=jsonl,
+                                  operator=info["operator"], part=info["part"], run_id=run_id,
+                                  resume=state, progress=out.bar, subscribers=out.subscribers)
+            finally:
+                instrument.close()
+            out.finish(result)
 
 
-def _finish(result: RunResult) -> None:
-    click.echo(result.run_id)
-    click.echo(f"{result.exit_status}: {result.reason}; {result.n_lines} lines, "
-               f"{result.n_samples} samples committed ({result.n_received} received this "
-               f"session), {result.n_faults} faults")
-    sys.exit(EXIT_CODES[result.exit_status])
+def summary_line(result: RunResult) -> str:
+    """The last line of a scan: how it ended and what was committed."""
+    return (f"{result.exit_status}: {result.reason}; {result.n_lines} lines, "
+            f"{result.n_samples} samples committed ({result.n_received} received this "
+            f"session), {result.n_faults} faults")

@@ -200,7 +200,7 @@ def test_progress_display_shows_lines_samples_rate(tmp_path):
         run_scan(flat_plan(n_lines=4), ScriptedInstrument(timeouts={1: 1}), store,
                  subscribers=[display], progress=False, retry_delay=0)
     text = screen.getvalue()
-    assert "lines 4/4" in text and "samples 36/36" in text and "samples/s" in text
+    assert "lines 4/4" in text and "samples 36/36" in text and "/s " in text
 
 
 def test_abort_interrupts_the_retry_backoff():

@@ -57,7 +57,9 @@ def test_scan_stores_every_sample_exactly_once(multi_plan, tmp_path):
     proc = toothscan("scan", "--plan", str(multi_plan), "--instrument", "sim://?accel=0&seed=3",
                      "--db", str(db), "--part", "P-1", "--operator", "ann", "--jsonl", str(out))
     assert proc.returncode == 0, proc.stderr
-    run_id, summary = proc.stdout.split("\n")[:2]
+    lines = proc.stdout.splitlines()  # the run id, a line per scan line, the summary
+    run_id, summary = lines[0], lines[-1]
+    assert len(lines) == 2 + 16
     assert summary.startswith("success: all 16 lines committed; 16 lines, 128 samples")
     plan = ScanPlan.load(multi_plan)
     assert {(line.tooth, line.flank) for line in plan.lines} == {
