@@ -37,6 +37,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("db", "db", "The run store's schema: create it, upgrade it, show its version."),
     ("sync", "sync", "Copy a machine's runs into another store (the plant's)."),
     ("compare", "compare", "Difference of two runs of one design, or of a run and a master."),
+    ("config", "config", "Show the effective settings (toothscan.toml) and where each came from."),
 ]
 
 
@@ -62,8 +63,17 @@ class ToothscanGroup(click.Group):
 
 @click.group(cls=ToothscanGroup)
 @click.version_option(package_name="toothscan")
-def cli() -> None:
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="Settings file (default: ./toothscan.toml over the user config "
+                   "directory's); command-line options win.")
+@click.pass_context
+def cli(ctx: click.Context, config_path: str | None) -> None:
     """toothscan: scan hypoid and spiral bevel gear flanks and build their digital real surface."""
+    from toothscan.config import load_settings
+
+    settings = load_settings(config_path)
+    ctx.obj = settings
+    ctx.default_map = settings.default_map([name for _, name, _ in COMMANDS])
 
 
 def run(argv: list[str] | None = None) -> int:
