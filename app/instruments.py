@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from toothscan.acquisition.engine import identify
 from toothscan.drivers.instrument import Instrument, InstrumentError
 from toothscan.drivers.urls import open_instrument as open_driver
@@ -17,9 +19,27 @@ def open_instrument(url: str) -> Instrument:
     return open_driver(url)
 
 
+DEVICE_SCHEMES = ("serial", "modbus+rtu")
+"""URL schemes whose path is a local serial device (``serial:///dev/ttyUSB0``)."""
+
+
+def device_path(url: str) -> str | None:
+    """The local device a serial URL names (None for a socket or another scheme)."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme.lower() not in DEVICE_SCHEMES:
+        return None
+    path = rest.split("?", 1)[0]
+    return path if path.startswith("/") else None
+
+
 def connect_instrument(url: str) -> Instrument:
-    """Open and connect; BadInput if the instrument cannot be reached."""
+    """Open and connect; BadInput if the instrument cannot be reached (a serial device that
+    does not exist is named as such)."""
     instrument = open_instrument(url)
+    path = device_path(url)
+    if path is not None and not os.path.exists(path):
+        instrument.close()
+        raise BadInput(f"no such device {path} (instrument {url})")
     try:
         instrument.connect()
     except (InstrumentError, OSError) as exc:

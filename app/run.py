@@ -10,8 +10,6 @@ from contextlib import ExitStack, nullcontext
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from toothscan.acquisition.documents import Subscriber
 from toothscan.acquisition.engine import RunEngine, RunResult
 from toothscan.acquisition.jsonl import JsonlWriter
@@ -65,20 +63,14 @@ def _announce(name: str, doc: dict[str, Any]) -> None:
 
 
 def select_tooth(plan: ScanPlan, tooth: int) -> ScanPlan:
-    """The lines of ``plan`` for one tooth; a plan of tooth 0 only is rotated to that tooth."""
+    """The lines of ``plan`` for one tooth; BadInput unless the plan covers that tooth (a
+    plan is never moved to another tooth: plan that tooth with ``toothscan plan --teeth``)."""
     teeth = plan.gear_pair.gear_teeth if plan.member == "gear" else plan.gear_pair.pinion_teeth
     if not 0 <= tooth < teeth:
         raise BadInput(f"--tooth {tooth}: the {plan.member} has teeth 0..{teeth - 1}")
     lines = [line for line in plan.lines if line.tooth == tooth]
     if not lines:
-        if any(line.tooth != 0 for line in plan.lines):
-            have = sorted({line.tooth for line in plan.lines})
-            raise BadInput(f"--tooth {tooth}: the plan has lines for teeth {have} only")
-        angle = 2 * np.pi * tooth / teeth
-        c, s = np.cos(angle), np.sin(angle)
-        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        lines = [dataclasses.replace(line, points=line.points @ rot.T,
-                                     normals=line.normals @ rot.T,
-                                     probe_centres=line.probe_centres @ rot.T, tooth=tooth)
-                 for line in plan.lines]
+        have = sorted({line.tooth for line in plan.lines})
+        raise BadInput(f"--tooth {tooth}: the plan has lines for teeth {have} only (plan "
+                       f"tooth {tooth} with `toothscan plan ... --teeth {tooth}`)")
     return dataclasses.replace(plan, lines=lines, teeth=[tooth])

@@ -44,7 +44,11 @@ LINE_TIMEOUT_S = 600.0
 """Default of the URL option ``line_timeout``: s for a whole SCAN_LINE."""
 logging.getLogger("pymodbus").addHandler(logging.NullHandler())  # no last-resort stderr noise
 _EXC_TEXT = {1: "illegal function", 2: "illegal address", 3: "illegal value",
-             4: "device failure", 6: "device busy"}
+             4: "device failure", 6: "device busy", 10: "gateway path unavailable",
+             11: "gateway target did not respond"}
+UNIT_EXCEPTIONS = (4, 10, 11)
+"""Exceptions that devices and gateways answer to a unit id that is not theirs: named as a
+likely unit id mismatch while no request of this connection has been answered."""
 
 
 class ModbusInstrument(Instrument):
@@ -71,6 +75,7 @@ class ModbusInstrument(Instrument):
         self.client: Any = None
         self._tokens = itertools.cycle(range(1, 0x10000))
         self._lock = threading.RLock()
+        self._answered = False  # a request of this unit id has had a normal answer
 
     # --- link -------------------------------------------------------------------------------
 
@@ -128,10 +133,11 @@ class ModbusInstrument(Instrument):
             if rr is not None and isinstance(rr, ExceptionResponse):
                 code = rr.exception_code
                 raise CommandRejected(self.url, command, f"exception {code}", code,
-                                      _EXC_TEXT.get(code, "exception response"))
+                                      self._exception_text(code))
             if rr is not None and not rr.isError():
                 bad = valid(rr) if valid else ""
                 if not bad:
+                    self._answered = True
                     return rr
                 kind, why = "corrupt", bad
             self.report(FaultEvent(kind, command, why, f"reconnect, retry {attempt + 1}"))
@@ -143,6 +149,13 @@ class ModbusInstrument(Instrument):
                     continue
         raise InstrumentTimeout(self.url, command, why, f"no valid response after "
                                 f"{self.retries + 1} tries")
+
+    def _exception_text(self, code: int) -> str:
+        text = _EXC_TEXT.get(code, "exception response")
+        if code in UNIT_EXCEPTIONS and not self._answered:
+            return (f"{text}, the answer to the first request for unit id {self.unit}: most "
+                    f"likely no device has unit id {self.unit} (check ?unit= in the URL)")
+        return text
 
     def _read(self, command: str, address: int, count: int,
               valid: Callable[[list[int]], str] | None = None) -> list[int]:

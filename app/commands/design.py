@@ -8,7 +8,7 @@ import click
 
 from toothscan.geometry.derive import derive_design
 from toothscan.geometry.design import load_design, parse_design, read_toml, to_toml
-from toothscan.geometry.errors import naming
+from toothscan.geometry.errors import BadInput, naming
 from toothscan.geometry.files import check_output, write_text
 from toothscan.geometry.flank import nominal_flank
 from toothscan.geometry.planning import zone_summary
@@ -23,9 +23,12 @@ def design() -> None:
 @click.argument("blank", type=click.Path(path_type=Path))
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
               help="Where to write the complete design file (TOML).")
-def derive(blank: Path, output: Path) -> None:
+@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
+def derive(blank: Path, output: Path, force: bool) -> None:
     """Complete BLANK.toml with first-order settings for every member with a [member.cutter]."""
     check_output(output, "design file")
+    if output.exists() and not force:
+        raise BadInput(f"{output}: exists; give --force to overwrite it")
     raw = derive_design(read_toml(blank), str(blank))
     notes = [line[1:].strip() for line in _leading_comments(blank)]
     header = "\n".join([

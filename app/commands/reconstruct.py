@@ -18,6 +18,7 @@ from toothscan.geometry.errors import BadInput
 from toothscan.geometry.files import output_dir
 
 if TYPE_CHECKING:
+    from toothscan.geometry.design import Design
     from toothscan.reconstruct.points_csv import PointsTable
     from toothscan.reconstruct.scan import Scan
 
@@ -78,6 +79,7 @@ def reconstruct(points_csv: Path, probe_radius: float | None, design_path: Path 
 
         design = load_design(design_path)
         nominal = nominal_flank(design, member=member, side=flank)
+        check_flank(scan, probe_radius, design, member, flank)
     opts = Options(segmentation=segmentation, flip=flip_normals,
                    tolerance=None if tolerance is None else tolerance * 1e-3)
     result = run(scan, probe_radius, nominal, val, opts=opts)
@@ -128,3 +130,33 @@ def _scans(table: PointsTable, given_validation: bool) -> tuple[Scan, Scan | Non
     scan = scan_of_table(table.subset(~is_val), MIN_LINES)
     val = scan_of_table(table.subset(is_val), min_lines=1) if is_val.any() else None
     return scan, val
+
+
+def check_flank(scan: Scan, probe_radius: float, design: Design, member: str, flank: str
+                ) -> None:
+    """BadInput naming the wrong flank when the probe centres do not lie one radius off
+    ``flank`` but do off the member's other flank."""
+    import numpy as np
+
+    from toothscan.geometry.flank import nominal_flank
+
+    def offset(side: str) -> float:
+        return float(np.median(nominal_flank(design, member=member, side=side)
+                               .project(scan.centres).distance))
+
+    off = offset(flank)
+    if _fits(off, probe_radius):
+        return
+    other = "concave" if flank == "convex" else "convex"
+    try:
+        fits_other = _fits(offset(other), probe_radius)
+    except BadInput:  # the member has no settings for the other flank
+        return
+    if fits_other:
+        raise BadInput(f"{scan.source}: points lie {off:.3g} mm from the {flank} flank; is this "
+                       f"the {other} flank?")
+
+
+def _fits(off: float, probe_radius: float) -> bool:
+    """The reconstruction's own test (reconstruct.pipeline.check_radius_against_flank)."""
+    return abs(off - probe_radius) <= max(0.25 * probe_radius, 0.05)

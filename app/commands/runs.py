@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import datetime
 import json
-import time
 
 import click
 from rich.console import Console
@@ -14,7 +14,11 @@ from toothscan.commands._stored import db_option
 
 
 def _when(t: float | None) -> str:
-    return "" if t is None else time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+    """Local date and time with the UTC offset of this machine's time zone."""
+    if t is None:
+        return ""
+    dt = datetime.datetime.fromtimestamp(t).astimezone()
+    return dt.isoformat(sep=" ", timespec="seconds")
 
 
 @click.command()

@@ -111,9 +111,11 @@ def scan(plan_path: str, url: str, db: str, part: str | None, tooth: int | None,
 @db_option()
 @click.option("--jsonl", type=click.Path(dir_okay=False), default=None,
               help="Append this session's documents to a JSONL file.")
+@click.option("--force", is_flag=True,
+              help="Continue on an instrument other than the run's (model or serial number).")
 @progress_options
-def resume(run: str, url: str, db: str, jsonl: str | None, quiet: bool, verbose: bool,
-           log_path: str | None) -> None:
+def resume(run: str, url: str, db: str, jsonl: str | None, force: bool, quiet: bool,
+           verbose: bool, log_path: str | None) -> None:
     """Continue an interrupted, aborted or failed run from its last committed line."""
     with RunStore(db, create=False) as store:
         run_id = store.resolve(run)
@@ -132,13 +134,35 @@ def resume(run: str, url: str, db: str, jsonl: str | None, quiet: bool, verbose:
         with ExitStack() as stack:
             out = Output(stack, quiet, verbose, log_path, len(state.done))
             instrument = connect_instrument(url)
-            try:
-                result = run_scan(plan, instrument, store, jsonl=jsonl,
-                                  operator=info["operator"], part=info["part"], run_id=run_id,
-                                  resume=state, progress=out.bar, subscribers=out.subscribers)
-            finally:
-                instrument.close()
+            stack.callback(instrument.close)
+            check_same_setup(info, instrument, force)
+            result = run_scan(plan, instrument, store, jsonl=jsonl, operator=info["operator"],
+                              part=info["part"], run_id=run_id, resume=state,
+                              progress=out.bar, subscribers=out.subscribers)
             out.finish(result)
+
+
+def check_same_setup(info: dict[str, Any], instrument: Any, force: bool) -> None:
+    """BadInput if ``instrument`` is not the one the run was measured on (model, serial
+    number; allowed with ``force``, with a warning) or has another probe radius (never)."""
+    from toothscan.acquisition.engine import identify
+
+    ident = identify(instrument)
+    run_id = info["run_id"]
+    if abs(ident.probe_radius - float(info["probe_radius"])) > 1e-6:
+        raise BadInput(f"run {run_id} was measured with a {info['probe_radius']:g} mm probe; "
+                       f"{instrument.url} has {ident.probe_radius:g} mm: it cannot be "
+                       "continued with another probe")
+    was = (info["sessions"][-1]["instrument"] if info["sessions"] else {})
+    before = (was.get("model", ""), was.get("serial_number", ""))
+    now = (ident.model, ident.serial_number)
+    if before == now:
+        return
+    text = (f"run {run_id} was measured on {before[0]} serial {before[1] or '?'}; "
+            f"{instrument.url} is {now[0]} serial {now[1] or '?'}")
+    if not force:
+        raise BadInput(f"{text}: give --force to continue it on this instrument")
+    click.echo(f"toothscan: warning: {text}: continuing (--force)", err=True)
 
 
 def summary_line(result: RunResult) -> str:

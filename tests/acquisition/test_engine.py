@@ -154,18 +154,16 @@ def test_probe_radius_mismatch_is_bad_input():
         RunEngine(ScriptedInstrument(radius=2.0), []).run(flat_plan())
 
 
-def test_select_tooth_filters_or_rotates():
+def test_select_tooth_filters_and_never_moves_a_plan():
     plan = flat_plan(n_lines=2, teeth=(0, 3))
     assert {line.tooth for line in select_tooth(plan, 3).lines} == {3}
     with pytest.raises(BadInput, match="teeth \\[0, 3\\] only"):
         select_tooth(plan, 4)
     single = flat_plan(n_lines=2)
-    rotated = select_tooth(single, 1)
-    angle = 2 * np.pi / 37
-    p0, p1 = single.lines[0].points[3], rotated.lines[0].points[3]
-    assert np.isclose(np.arctan2(p1[1], p1[0]) - np.arctan2(p0[1], p0[0]), angle)
-    assert np.allclose(np.linalg.norm(rotated.lines[0].probe_centres - rotated.lines[0].points,
-                                      axis=1), 1.0)
+    with pytest.raises(BadInput) as exc:
+        select_tooth(single, 5)
+    assert str(exc.value) == ("--tooth 5: the plan has lines for teeth [0] only (plan tooth 5 "
+                              "with `toothscan plan ... --teeth 5`)")
     with pytest.raises(BadInput, match="teeth 0..36"):
         select_tooth(single, 37)
 
