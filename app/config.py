@@ -78,7 +78,7 @@ def load_settings(explicit: str | None = None) -> Settings:
         for key, value in read_config(path).items():
             settings.values[key] = value
             settings.sources[key] = str(path.resolve())
-        settings.files.append(path)
+        settings.files.append(path.resolve())
     return settings
 
 
