@@ -39,7 +39,7 @@ def connect_instrument(url: str) -> Instrument:
     path = device_path(url)
     if path is not None and not os.path.exists(path):
         instrument.close()
-        raise BadInput(f"no such device {path} (instrument {url})")
+        raise BadInput(f"cannot reach instrument {url}: no such device {path}")
     try:
         instrument.connect()
     except (InstrumentError, OSError) as exc:

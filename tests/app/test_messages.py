@@ -98,7 +98,7 @@ def test_missing_serial_device_is_named(tmp_path, capsys, scheme):
     url = f"{scheme}://{device}?baud=115200"
     code, _, err = _cli(capsys, "instrument", url, "identify")
     assert code == 2
-    assert err == f"toothscan: error: no such device {device} (instrument {url})\n"
+    assert err == f"toothscan: error: cannot reach instrument {url}: no such device {device}\n"
 
 
 @pytest.fixture
