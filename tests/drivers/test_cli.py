@@ -121,7 +121,8 @@ def test_unreachable_instrument_is_bad_input_in_one_line():
     if os.path.exists("/dev/nonexistent-tty"):
         pytest.skip("unexpected device")
     out = toothscan("instrument", "serial:///dev/nonexistent-tty?retries=1", "identify")
-    assert out.returncode == 2 and "could not reconnect" in out.stderr
+    assert out.returncode == 2  # the real cause, not "could not reconnect"
+    assert out.stderr.endswith(": no such device /dev/nonexistent-tty\n")
 
 
 @pytest.mark.parametrize("option, fmt", [("--modbus-tcp", "127.0.0.1:{}"),
