@@ -196,6 +196,9 @@ def _difference(a: Rebuilt, b: Rebuilt, spec: GridSpec) -> FlankDifference:
     ff, pp = np.meshgrid(face, profile)
     dense = (sample_surface(b.result, b.nominal, ff, pp).deviation
              - sample_surface(a.result, a.nominal, ff, pp).deviation).reshape(ff.shape) * UM
+    if not np.isfinite(dense).any():
+        raise BadInput(f"runs {a.run_id} and {b.run_id}: no area of tooth {a.tooth} {a.flank} "
+                       "is measured in both: nothing to compare")
     return FlankDifference(
         a.tooth, a.flank, ta.face_mm, ta.profile_mm, ta.values_um, tb.values_um,
         axes.face(face), axes.profile(profile), dense,
