@@ -21,13 +21,11 @@ from dataclasses import dataclass, replace
 from itertools import repeat
 from typing import TYPE_CHECKING, Any
 
-from toothscan.acquisition.checks import PlannedLine, RunChecks, check_document
+from toothscan.acquisition.checks import ROLES, PlannedLine, RunChecks, check_document
 from toothscan.acquisition.documents import DocumentRouter, samples_arrays
-from toothscan.acquisition.store.schema import Database, pack_plan
+from toothscan.acquisition.store.schema import Connection, Database, pack_plan
 
 if TYPE_CHECKING:
-    import sqlite3
-
     import numpy as np
 
 CHECKPOINTS = ("start", "line_end", "stop")
@@ -35,14 +33,16 @@ CHECKPOINTS = ("start", "line_end", "stop")
 
 @dataclass
 class StoredLine:
-    """A line of a run as the store records it: its place and the normals of its targets
-    (unit, out of the material; None when the run does not know them)."""
+    """A line of a run as the store records it: its place, the normals of its targets
+    (unit, out of the material; None when the run does not know them) and its role
+    ('measure' builds the model, 'validation' checks it)."""
 
     line_id: int
     tooth: int
     flank: str
     n_targets: int
     normals: np.ndarray | None = None
+    role: str = "measure"
 
 
 @dataclass
@@ -66,7 +66,9 @@ class StoreWriter(DocumentRouter):
         self._checks: dict[str, RunChecks] = {}
         self._pending: list[tuple[str, Any]] = []
         self._deferred = False
-        self._conn: sqlite3.Connection | None = None
+        self._conn: Connection | None = None
+        self._claimed: set[int] = set()
+        self._stopped: list[int] = []
 
     def __call__(self, name: str, doc: dict[str, Any]) -> None:
         check_document(name, doc)
@@ -116,6 +118,7 @@ class StoreWriter(DocumentRouter):
                 return
             state = (dict(self._keys), dict(self._ord), dict(self._session),
                      {run: replace(cur) for run, cur in self._open.items()})
+            claimed = set(self._claimed)
             try:
                 with self.db.transaction() as conn, self.db.errors():
                     self._conn = conn
@@ -128,17 +131,30 @@ class StoreWriter(DocumentRouter):
                             super().__call__(name, doc)
             except BaseException:
                 self._keys, self._ord, self._session, self._open = state
+                self._release(self._claimed - claimed)
+                self._claimed = claimed
                 raise
             finally:
                 self._conn = None
+                self._stopped, stopped = [], self._stopped
             self._pending.clear()
+            self._release(set(stopped) & self._claimed)
+
+    def _release(self, runs: set[int]) -> None:
+        """This writer writes ``runs`` no more (another process may resume them)."""
+        for run in runs:
+            self._claimed.discard(run)
+            self.db.release_run(run)
 
     def close(self) -> None:
         """Write what was received (an attempt in flight becomes 'interrupted')."""
         with self.db.lock:
             if self._pending:
                 self._pending += [("close", run_id) for run_id in self._checks]
-            self.flush()
+            try:
+                self.flush()
+            finally:
+                self._release(set(self._claimed))
 
     @contextmanager
     def deferred(self) -> Iterator[None]:
@@ -159,6 +175,10 @@ class StoreWriter(DocumentRouter):
         with self.db.lock:
             if run_id not in self._checks:
                 raise ValueError(f"run {run_id} has no start document in this stream")
+            bad = [li for li in lines if li.role not in ROLES]
+            if bad:
+                raise ValueError(f"line {bad[0].line_id}: role {bad[0].role!r} is not one of "
+                                 f"{', '.join(ROLES)}")
             self._checks[run_id].declare({li.line_id: PlannedLine(li.n_targets, li.tooth,
                                                                   li.flank) for li in lines})
             self._pending.append(("declare", (run_id, lines)))
@@ -190,6 +210,9 @@ class StoreWriter(DocumentRouter):
             run, session = self._resumed_run(doc["run_id"], *row)
         self._keys[doc["run_id"]] = run
         self._session[run] = session
+        if run not in self._claimed:
+            self.db.claim_run(self._conn, run, doc["run_id"])  # type: ignore[arg-type]
+            self._claimed.add(run)
         self._sql("INSERT INTO sessions (run, session, ord, started, instrument, host, pid)"
                   " VALUES (?,?,?,?,?,?,?)",
                   (run, session, self._next_ord(run), doc["time"], json.dumps(doc["instrument"]),
@@ -197,12 +220,14 @@ class StoreWriter(DocumentRouter):
 
     def _new_run(self, doc: dict[str, Any]) -> int:
         plan = doc["plan"]
+        member = plan["member"] if plan is not None else doc.get("member", "")
         run = self._sql(
             "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius, operator,"
-            " part, status) VALUES (?,?,?,?,?,?,?, 'running')",
+            " part, status, member) VALUES (?,?,?,?,?,?,?, 'running', ?) RETURNING id",
             (doc["run_id"], doc["time"], None if plan is None else pack_plan(plan),
-             doc["design_hash"], doc["probe_radius"], doc["operator"], json.dumps(doc["part"])),
-        ).lastrowid
+             doc["design_hash"], doc["probe_radius"], doc["operator"], json.dumps(doc["part"]),
+             member),
+        ).fetchone()[0]
         if plan is not None:
             self._declare(run, plan_lines(plan))
         self._ord[run] = 0
@@ -222,18 +247,16 @@ class StoreWriter(DocumentRouter):
         return run, session
 
     def _declare(self, run: int, lines: list[StoredLine]) -> None:
-        self._conn.executemany(  # type: ignore[union-attr]
-            "INSERT INTO lines VALUES (?,?,?,?,?,?)",
-            [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets)
-             for pos, li in enumerate(lines)])
+        assert self._conn is not None, "documents are written by flush()"
+        self._conn.insert("lines", 7, [(run, li.line_id, pos, li.tooth, li.flank, li.n_targets,
+                                        li.role) for pos, li in enumerate(lines)])
         import numpy as np
 
         for li in lines:
             if li.normals is not None:
-                self._conn.executemany(  # type: ignore[union-attr]
-                    "INSERT INTO targets VALUES (?,?,?,?,?,?)",
-                    zip(repeat(run), repeat(li.line_id), range(len(li.normals)),
-                        *np.asarray(li.normals, dtype=float).T.tolist(), strict=False))
+                self._conn.insert("targets", 6, zip(
+                    repeat(run), repeat(li.line_id), range(len(li.normals)),
+                    *np.asarray(li.normals, dtype=float).T.tolist(), strict=False))
 
     def on_line_start(self, doc: dict[str, Any]) -> None:
         run = self._key(doc["run_id"])
@@ -255,10 +278,9 @@ class StoreWriter(DocumentRouter):
     def on_samples(self, doc: dict[str, Any]) -> None:
         run, cur = self._current(doc)
         seq, index, xyz = samples_arrays(doc)
-        self._conn.executemany(  # type: ignore[union-attr]
-            "INSERT INTO samples VALUES (?,?,?,?,?,?,?,?)",
-            zip(repeat(run), repeat(cur.line_id), repeat(cur.attempt), index.tolist(),
-                seq.tolist(), *xyz.T.tolist(), strict=False))
+        self._conn.insert(  # type: ignore[union-attr]
+            "samples", 8, zip(repeat(run), repeat(cur.line_id), repeat(cur.attempt),
+                              index.tolist(), seq.tolist(), *xyz.T.tolist(), strict=False))
         cur.count += len(seq)
 
     def on_line_end(self, doc: dict[str, Any]) -> None:
@@ -285,6 +307,7 @@ class StoreWriter(DocumentRouter):
                    doc["n_lines"], doc["n_samples"], run, self._session[run]))
         self._sql("UPDATE runs SET status=?, reason=? WHERE id=?",
                   (doc["exit_status"], doc["reason"], run))
+        self._stopped.append(run)
 
     def _close_open(self, run: int | str) -> None:
         if isinstance(run, str):  # a run id (from close)
@@ -302,9 +325,10 @@ def plan_lines(plan: dict[str, Any]) -> list[StoredLine]:
     source = getattr(plan, "source", None)  # a PlanDict: its plan's arrays
     if source is not None:
         return [StoredLine(line.id, line.tooth, line.flank or source.flank, len(line),
-                           line.normals) for line in source.lines]
+                           line.normals, line.role) for line in source.lines]
     return [
         StoredLine(line["id"], line.get("tooth", 0), line.get("flank") or plan["flank"],
-                   len(line["targets"]), np.array([t["normal"] for t in line["targets"]]))
+                   len(line["targets"]), np.array([t["normal"] for t in line["targets"]]),
+                   line.get("role", "measure"))
         for line in plan["lines"]
     ]

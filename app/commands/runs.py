@@ -2,22 +2,27 @@
 
 from __future__ import annotations
 
+import datetime
 import json
-import time
 
 import click
 from rich.console import Console
 from rich.table import Table
 
 from toothscan.acquisition.store import RunStore
+from toothscan.commands._stored import db_option
 
 
 def _when(t: float | None) -> str:
-    return "" if t is None else time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
+    """Local date and time with the UTC offset of this machine's time zone."""
+    if t is None:
+        return ""
+    dt = datetime.datetime.fromtimestamp(t).astimezone()
+    return dt.isoformat(sep=" ", timespec="seconds")
 
 
 @click.command()
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 def runs(db: str) -> None:
     """List the runs of a store."""
     with RunStore(db, create=False) as store:
@@ -33,7 +38,7 @@ def runs(db: str) -> None:
 
 @click.command()
 @click.argument("run")
-@click.option("--db", required=True, type=click.Path(dir_okay=False), help="Run store (SQLite).")
+@db_option()
 @click.option("--json", "as_json", is_flag=True, help="Print everything as JSON.")
 def show(run: str, db: str, as_json: bool) -> None:
     """Show one run: summary, sessions, lines and faults."""
