@@ -9,15 +9,16 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,plant]'
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/toothscan demo -o demo-out
 
+# TOOTHSCAN_REQUIRE_PG=1: the PostgreSQL tests fail, never skip, where no server can start.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	TOOTHSCAN_REQUIRE_PG=1 $(BIN)/python -m pytest
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -30,11 +31,14 @@ def spiral() -> Design:
 @pytest.fixture(scope="session")
 def pg_cluster():
     """A PostgreSQL server for the session (tests/pgcluster.py); skipped, with the reason,
-    only where no server can be started (no binaries, no psycopg)."""
+    only where no server can be started (no binaries, no psycopg), and failed instead with
+    TOOTHSCAN_REQUIRE_PG=1 (``make test``, so CI never skips them silently)."""
     from tests import pgcluster
 
     reason = pgcluster.why_not()
     if reason is not None:
+        if os.environ.get("TOOTHSCAN_REQUIRE_PG") == "1":
+            pytest.fail(f"TOOTHSCAN_REQUIRE_PG=1 but {reason}")
         pytest.skip(reason)
     cluster = pgcluster.start_cluster()
     yield cluster

@@ -29,6 +29,7 @@ def reprocess_all(db: str, output: str, design_name: str | None, tooth: int | No
                   workers: int | None, scheduler: str | None, force: bool) -> None:
     """Every complete run of ``db`` (those ``since`` and ``design_name`` choose) reprocessed
     on Dask into ``output`` and the store's results; exit code 1 if a run failed."""
+    _require_dask()
     from toothscan.batch import (
         BatchOptions,
         dask_client,
@@ -67,6 +68,15 @@ def reprocess_all(db: str, output: str, design_name: str | None, tooth: int | No
                f"{len(summary.failed)} failed, in {summary.seconds:.1f} s -> {out}/")
     if summary.failed:
         sys.exit(1)
+
+
+def _require_dask() -> None:
+    """BadInput (one line) where dask.distributed, an optional dependency, is missing."""
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise BadInput("reprocess --all needs dask.distributed, which is not installed "
+                       "(pip install 'toothscan[plant]')") from None
 
 
 def _since(text: str | None) -> float | None:
