@@ -59,3 +59,18 @@ def store_target(request, tmp_path) -> str:
     if request.param == "sqlite":
         return str(tmp_path / "runs.db")
     return request.getfixturevalue("pg_url")
+
+
+@pytest.fixture
+def other_target(request, tmp_path, store_target) -> str:
+    """A second new store of ``store_target``'s backend (for copies between two stores)."""
+    if "://" not in store_target:
+        return str(tmp_path / "other.db")
+    return request.getfixturevalue("pg_cluster").url(_other_database(request))
+
+
+def _other_database(request) -> str:
+    cluster = request.getfixturevalue("pg_cluster")
+    name = cluster.create_database()
+    request.addfinalizer(lambda: cluster.drop_database(name))
+    return name

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import signal
-import sqlite3
 import time
 
 import numpy as np
@@ -24,11 +23,11 @@ def _docs(engine_sinks: list) -> list:
     return seen
 
 
-def test_stream_and_store_hold_every_sample_once(tmp_path):
+def test_stream_and_store_hold_every_sample_once(store_target):
     plan = flat_plan(n_lines=3, teeth=(0, 5), flanks=("concave", "convex"))
     inst = ScriptedInstrument()
     seen: list = []
-    with RunStore(tmp_path / "runs.db") as store:
+    with RunStore(store_target) as store:
         result = run_scan(plan, inst, store, subscribers=[lambda n, d: seen.append((n, d))],
                           progress=False)
         info = store.run(result.run_id)
@@ -48,23 +47,22 @@ def test_stream_and_store_hold_every_sample_once(tmp_path):
         np.testing.assert_allclose(li.normals, line.normals)
 
 
-def test_timeouts_rescan_the_line_and_keep_the_failed_attempt(tmp_path):
+def test_timeouts_rescan_the_line_and_keep_the_failed_attempt(store_target):
     plan = flat_plan(n_lines=4)
     inst = ScriptedInstrument(timeouts={2: 2})
-    with RunStore(tmp_path / "runs.db") as store:
+    with RunStore(store_target) as store:
         result = run_scan(plan, inst, store, progress=False, retry_delay=0)
         info = store.run(result.run_id)
-        db = store.path
+        rows = store.db.query("SELECT attempt, status, n_samples FROM attempts WHERE line_id=2 "
+                              "ORDER BY attempt")
+        (kept,), = store.db.query("SELECT count(*) FROM samples WHERE line_id=2")
     assert result.exit_status == "success" and result.n_faults == 2
     line2 = info["lines"][2]
     assert line2["attempts"] == 3 and line2["committed"] == 3 and line2["n_samples"] == 9
     assert [f["action"] for f in info["faults"]] == [
         "reconnect and re-scan line 2 as attempt 2", "reconnect and re-scan line 2 as attempt 3"]
-    with sqlite3.connect(db) as con:
-        rows = con.execute("SELECT attempt, status, n_samples FROM attempts WHERE line_id=2 "
-                           "ORDER BY attempt").fetchall()
-        kept = con.execute("SELECT count(*) FROM samples WHERE line_id=2").fetchone()[0]
-    assert rows == [(1, "interrupted", 4), (2, "interrupted", 4), (3, "committed", 9)]
+    assert [tuple(r) for r in rows] == [
+        (1, "interrupted", 4), (2, "interrupted", 4), (3, "committed", 9)]
     assert kept == 4 + 4 + 9
     assert inst.connects == 2
 
@@ -80,9 +78,9 @@ def test_retries_are_bounded(tmp_path):
     assert info["faults"][-1]["action"] == "gave up: stopped the run"
 
 
-def test_alarm_fails_the_run_with_the_reason(tmp_path):
+def test_alarm_fails_the_run_with_the_reason(store_target):
     inst = ScriptedInstrument(alarm_line=3)
-    with RunStore(tmp_path / "runs.db") as store:
+    with RunStore(store_target) as store:
         result = run_scan(flat_plan(n_lines=5), inst, store, progress=False)
         info = store.run(result.run_id)
         state = ResumeState.from_attempts(store.run(result.run_id)["attempts"])
@@ -110,7 +108,7 @@ def test_ctrl_c_once_stops_after_the_line(tmp_path):
     assert info["n_lines"] == 2 and [li["committed"] for li in info["lines"]] == [1, 1] + [None] * 3
 
 
-def test_ctrl_c_twice_aborts_at_once_and_keeps_samples(tmp_path):
+def test_ctrl_c_twice_aborts_at_once_and_keeps_samples(store_target):
     plan = flat_plan(n_lines=5)
 
     def press(line_id: int, start: int) -> None:
@@ -118,13 +116,12 @@ def test_ctrl_c_twice_aborts_at_once_and_keeps_samples(tmp_path):
             signal.raise_signal(signal.SIGINT)
 
     inst = ScriptedInstrument(on_batch=press)
-    with RunStore(tmp_path / "runs.db") as store:
+    with RunStore(store_target) as store:
         result = run_scan(plan, inst, store, progress=False)
         info = store.run(result.run_id)
-        with sqlite3.connect(store.path) as con:
-            kept = con.execute("SELECT count(*), max(status) FROM samples JOIN attempts USING "
-                               "(run, line_id, attempt) WHERE line_id=1").fetchone()
-            stored = con.execute("SELECT count(*) FROM samples").fetchone()[0]
+        kept, = store.db.query("SELECT count(*), max(status) FROM samples JOIN attempts USING "
+                               "(run, line_id, attempt) WHERE line_id=1")
+        (stored,), = store.db.query("SELECT count(*) FROM samples")
     time.sleep(0.1)  # the instrument's abort is sent from a thread
     assert inst.aborted
     assert result.exit_status == "abort" and "twice" in result.reason

@@ -1,4 +1,6 @@
-"""Run store, export/import round trips and the store commands, in process."""
+"""Run store, export/import round trips and the store commands, in process, on both
+backends (``store_target``: a SQLite file, a PostgreSQL database) where the test is not
+about the SQLite file itself."""
 
 from __future__ import annotations
 
@@ -13,9 +15,9 @@ from toothscan.run import run_scan
 
 
 @pytest.fixture
-def db(tmp_path):
+def db(store_target):
     """A store with one complete run (with a re-scanned line) and one failed run."""
-    path = tmp_path / "runs.db"
+    path = store_target
     with RunStore(path) as store:
         ok = run_scan(flat_plan(n_lines=5, teeth=(0, 2)), ScriptedInstrument(timeouts={3: 1}),
                       store, progress=False, retry_delay=0, operator="ann", part={"serial": "P7"})
@@ -24,14 +26,14 @@ def db(tmp_path):
     return path, ok.run_id, bad.run_id
 
 
-def test_jsonl_export_import_export_is_identical(db, tmp_path, capsys):
+def test_jsonl_export_import_export_is_identical(db, other_target, tmp_path, capsys):
     path, run_id, _ = db
     first, again = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
     assert cli(capsys, "export", run_id, "--db", str(path), "--format", "jsonl", "-o",
                str(first))[0] == 0
-    code, out, _ = cli(capsys, "import", str(first), "--db", str(tmp_path / "other.db"))
+    code, out, _ = cli(capsys, "import", str(first), "--db", other_target)
     assert code == 0 and out.strip() == run_id
-    assert cli(capsys, "export", run_id, "--db", str(tmp_path / "other.db"), "--format", "jsonl",
+    assert cli(capsys, "export", run_id, "--db", other_target, "--format", "jsonl",
                "-o", str(again))[0] == 0
     assert first.read_bytes() == again.read_bytes()
     text = first.read_text()
@@ -90,8 +92,12 @@ def test_foreign_or_garbage_db_is_bad_input(tmp_path, capsys, content, message):
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
 
 
-def test_corrupt_store_is_bad_input(db, capsys):
-    path, run_id, _ = db
+def test_corrupt_store_is_bad_input(tmp_path, capsys):
+    path = tmp_path / "runs.db"
+    with RunStore(path) as store:
+        run_id = run_scan(flat_plan(n_lines=5), ScriptedInstrument(), store,
+                          progress=False).run_id
+    capsys.readouterr()
     with RunStore(path):
         pass  # checkpoint the WAL into the main file
     data = bytearray(path.read_bytes())
@@ -102,7 +108,7 @@ def test_corrupt_store_is_bad_input(db, capsys):
     assert code == 2 and "run store" in err and len(err.strip().splitlines()) == 1
 
 
-def test_missing_db_and_unknown_run(tmp_path, db, capsys):
+def test_missing_db_and_unknown_run(tmp_path, db, capsys):  # db: an unknown run on both
     code, _, err = cli(capsys, "runs", "--db", str(tmp_path / "none.db"))
     assert code == 2 and "no such run store" in err
     code, _, err = cli(capsys, "show", "nope", "--db", str(db[0]))
@@ -121,16 +127,17 @@ def test_malformed_jsonl_names_file_and_line(tmp_path, capsys, text, message):
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
 
 
-def test_jsonl_import_is_all_or_nothing(db, tmp_path, capsys):
+def test_jsonl_import_is_all_or_nothing(db, other_target, tmp_path, capsys):
     path, run_id, _ = db
     out = tmp_path / "a.jsonl"
     cli(capsys, "export", run_id, "--db", str(path), "--format", "jsonl", "-o", str(out))
     lines = out.read_text().splitlines()
     lines[5] = lines[5].replace('"xyz":[[', '"xyz":[["a",')
     out.write_text("\n".join(lines) + "\n")
-    code, _, err = cli(capsys, "import", str(out), "--db", str(tmp_path / "new.db"))
+    code, _, err = cli(capsys, "import", str(out), "--db", other_target)
     assert code == 2 and "a.jsonl:6:" in err
-    assert RunStore(tmp_path / "new.db").runs() == []
+    with RunStore(other_target) as other:
+        assert other.runs() == []
     code, _, err = cli(capsys, "import", str(out), "--db", str(path))
     assert code == 2 and "already in" in err
 
@@ -178,21 +185,21 @@ def test_reprocess_rebuilds_every_tooth_and_flank(db, tmp_path, capsys):
     assert code == 2 and "no committed (tooth, flank)" in err
 
 
-def test_live_jsonl_of_a_resumed_run_imports_as_the_stored_run(tmp_path, capsys):
+def test_live_jsonl_of_a_resumed_run_imports_as_the_stored_run(store_target, other_target,
+                                                              tmp_path, capsys):
     """The JSONL written live (scan, alarm, resume appending) holds the run the store holds."""
     plan, live = flat_plan(n_lines=4), tmp_path / "live.jsonl"
-    with RunStore(tmp_path / "runs.db") as store:
+    with RunStore(store_target) as store:
         first = run_scan(plan, ScriptedInstrument(alarm_line=2), store, progress=False,
                          jsonl=live)
         state = ResumeState.from_attempts(store.run(first.run_id)["attempts"])
         again = run_scan(plan, ScriptedInstrument(), store, progress=False, jsonl=live,
                          run_id=first.run_id, resume=state)
     assert (first.exit_status, again.exit_status, again.n_lines) == ("fail", "success", 4)
-    assert cli(capsys, "import", str(live), "--db", str(tmp_path / "copy.db"))[0] == 0
+    assert cli(capsys, "import", str(live), "--db", other_target)[0] == 0
     exports = []
-    for name in ("runs.db", "copy.db"):
-        out = tmp_path / f"{name}.jsonl"
-        cli(capsys, "export", first.run_id, "--db", str(tmp_path / name), "--format", "jsonl",
-            "-o", str(out))
+    for k, target in enumerate((store_target, other_target)):
+        out = tmp_path / f"{k}.jsonl"
+        cli(capsys, "export", first.run_id, "--db", target, "--format", "jsonl", "-o", str(out))
         exports.append(out.read_text())
     assert exports[0] == exports[1] and exports[0].count('"name":"start"') == 2
