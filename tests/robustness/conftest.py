@@ -61,6 +61,21 @@ def good(template, tmp_path) -> Good:
     return Good(path, dict(template.runs))
 
 
+@pytest.fixture
+def good_target(template, store_target) -> str:
+    """The template's runs in a new store of each backend (copied with sync into
+    PostgreSQL)."""
+    if "://" not in store_target:
+        shutil.copy(template.path, store_target)
+        return store_target
+    from toothscan.acquisition.store import RunStore
+    from toothscan.acquisition.store.copy import sync_runs
+
+    with RunStore(template.path, create=False) as src, RunStore(store_target) as dst:
+        assert len(sync_runs(src, dst).copied) == len(template.runs)
+    return store_target
+
+
 @pytest.fixture(scope="session")
 def exports(template) -> dict[str, Path]:
     """The template's first run exported as CSV and JSONL."""

@@ -145,38 +145,44 @@ def test_item02_the_writer_rolls_back_a_start_it_cannot_store(good, exports):
     assert_still_lists(good.path, good.runs)
 
 
-def _forge(db: Path, sql: str, args: tuple = ()) -> None:
-    with closing(sqlite3.connect(db)) as con:
-        con.execute(sql, args)
-        con.commit()
+def _forge(target: str, sql: str, args: tuple = ()) -> None:
+    """One statement (``?`` placeholders) on a store of either backend."""
+    from toothscan.acquisition.store import RunStore
+
+    with RunStore(target, create=False) as store, store.db.transaction() as conn:
+        conn.execute(sql, args)
 
 
 @pytest.mark.parametrize("damage", ["orphan", "part", "created", "status", "plan"])
-def test_item02_a_damaged_run_is_listed_with_its_reason_and_stops_nothing(good, tmp_path,
-                                                                          damage):
-    run_id, other = list(good.runs)
+def test_item02_a_damaged_run_is_listed_with_its_reason_and_stops_nothing(good_target, template,
+                                                                          tmp_path, damage):
+    """On both backends (PostgreSQL's typed columns refuse a text ``created``)."""
+    run_id, other = list(template.runs)
+    target = good_target
+    if damage == "created" and "://" in target:
+        pytest.skip("a PostgreSQL REAL column cannot hold the text 'yesterday'")
     if damage == "orphan":  # what a start that failed half-way left behind
-        _forge(good.path, "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius,"
+        _forge(target, "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius,"
                " operator, part, status) VALUES ('20200101T000000-0bad', 1.6e9, NULL, '', 1.0,"
                " '', '{}', 'running')")
         bad = "20200101T000000-0bad"
     else:
         column, value = {"part": ("part", "[1]"), "created": ("created", "yesterday"),
                          "status": ("status", "exploded"), "plan": ("plan", "{not json")}[damage]
-        _forge(good.path, f"UPDATE runs SET {column}=? WHERE run_id=?", (value, other))
+        _forge(target, f"UPDATE runs SET {column}=? WHERE run_id=?", (value, other))
         bad = other
-    code, out, err = cli("runs", "--db", str(good.path))
+    code, out, err = cli("runs", "--db", target)
     assert code == 0 and run_id in out and bad in out, err
     if damage != "plan":  # a plan is unpacked when the run is read, not when it is listed
         assert "damaged" in out
-    assert_refused(cli("show", bad, "--db", str(good.path)), 2, bad, "damaged")
-    assert_refused(cli("export", bad, "--db", str(good.path), "--format", "jsonl", "-o",
+    assert_refused(cli("show", bad, "--db", target), 2, bad, "damaged")
+    assert_refused(cli("export", bad, "--db", target, "--format", "jsonl", "-o",
                        str(tmp_path / "x.jsonl")), 2, bad)
-    assert_refused(cli("resume", bad, "--db", str(good.path), "--instrument",
+    assert_refused(cli("resume", bad, "--db", target, "--instrument",
                        "sim://?accel=0"), 2, bad)
     if damage != "plan":
-        assert cli("show", run_id, "--db", str(good.path))[0] == 0
-        assert cli("export", run_id, "--db", str(good.path), "--format", "csv", "-o",
+        assert cli("show", run_id, "--db", target)[0] == 0
+        assert cli("export", run_id, "--db", target, "--format", "csv", "-o",
                    str(tmp_path / "ok.csv"))[0] == 0
 
 
