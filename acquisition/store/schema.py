@@ -276,8 +276,9 @@ class Database:
 
     def upgrade(self) -> tuple[int, int]:
         """Bring the schema to :data:`SCHEMA_VERSION` (an empty database gets the whole
-        schema) in one transaction: all of it or, on any failure, none. Returns (from, to)."""
-        with self.transaction() as conn:
+        schema) in one transaction: all of it or, on any failure, none (a BadInput naming
+        the store). Returns (from, to)."""
+        with self.transaction() as conn, self.errors():
             self._lock_schema(conn)
             before = self._read_schema(conn).version
             if before > SCHEMA_VERSION:

@@ -1,4 +1,5 @@
-"""``toothscan scan`` and friends against the in-process simulator, in subprocesses."""
+"""``toothscan scan`` and friends against the in-process simulator, in subprocesses; the
+store tests on both backends (``store_target``)."""
 
 from __future__ import annotations
 
@@ -15,29 +16,37 @@ import pytest
 
 from tests.acquisition.helpers import ROOT, sim_url, toothscan
 from toothscan.acquisition.store import RunStore
+from toothscan.geometry.errors import BadInput
 from toothscan.geometry.plan import ScanPlan
 
 
-def committed(db: Path) -> int:
-    """Committed lines in the store (0 while it does not exist yet)."""
-    if not db.exists():
-        return 0
-    with closing(sqlite3.connect(db, timeout=5)) as con:
-        try:
-            return con.execute("SELECT count(*) FROM attempts WHERE status='committed'"
-                               ).fetchall()[0][0]
-        except sqlite3.OperationalError:
+def committed(db: Path | str) -> int:
+    """Committed lines in the store, a file or a URL (0 while it does not exist yet)."""
+    if "://" not in str(db):
+        if not Path(db).exists():
             return 0
+        with closing(sqlite3.connect(db, timeout=5)) as con:
+            try:
+                return con.execute("SELECT count(*) FROM attempts WHERE status='committed'"
+                                   ).fetchall()[0][0]
+            except sqlite3.OperationalError:
+                return 0
+    try:
+        with RunStore(db, create=False) as store:
+            (n,), = store.db.query("SELECT count(*) FROM attempts WHERE status='committed'")
+            return n
+    except BadInput:  # no schema yet
+        return 0
 
 
-def start_scan(plan: Path, url: str, db: Path) -> subprocess.Popen:
+def start_scan(plan: Path, url: str, db: Path | str) -> subprocess.Popen:
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
     return subprocess.Popen([sys.executable, "-m", "toothscan.cli", "scan", "--plan",
                              str(plan), "--instrument", url, "--db", str(db)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def wait_for(proc: subprocess.Popen, db: Path, lines: int, timeout: float = 30) -> None:
+def wait_for(proc: subprocess.Popen, db: Path | str, lines: int, timeout: float = 30) -> None:
     deadline = time.monotonic() + timeout
     while committed(db) < lines:
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -46,14 +55,14 @@ def wait_for(proc: subprocess.Popen, db: Path, lines: int, timeout: float = 30) 
         time.sleep(0.02)
 
 
-def lines_and_counts(db: Path, run_id: str) -> list[tuple[int, int]]:
+def lines_and_counts(db: Path | str, run_id: str) -> list[tuple[int, int]]:
     with RunStore(db, create=False) as store:
         return [(li.line_id, len(s)) for li, _, s in store.committed_lines(run_id)]
 
 
-def test_scan_stores_every_sample_exactly_once(multi_plan, tmp_path):
+def test_scan_stores_every_sample_exactly_once(multi_plan, store_target, tmp_path):
     """Both flanks of two teeth on sim:// with its default design (the example)."""
-    db, out = tmp_path / "runs.db", tmp_path / "run.jsonl"
+    db, out = store_target, tmp_path / "run.jsonl"
     proc = toothscan("scan", "--plan", str(multi_plan), "--instrument", "sim://?accel=0&seed=3",
                      "--db", str(db), "--part", "P-1", "--operator", "ann", "--jsonl", str(out))
     assert proc.returncode == 0, proc.stderr
@@ -62,8 +71,8 @@ def test_scan_stores_every_sample_exactly_once(multi_plan, tmp_path):
     plan = ScanPlan.load(multi_plan)
     assert {(line.tooth, line.flank) for line in plan.lines} == {
         (0, "concave"), (0, "convex"), (5, "concave"), (5, "convex")}
-    with sqlite3.connect(db) as con:
-        rows = con.execute("SELECT line_id, idx, seq FROM samples ORDER BY seq").fetchall()
+    with RunStore(db, create=False) as store:
+        rows = store.db.query("SELECT line_id, idx, seq FROM samples ORDER BY seq")
     assert [seq for _, _, seq in rows] == list(range(plan.n_targets))
     assert sorted((lid, idx) for lid, idx, _ in rows) == [
         (line.id, j) for line in plan.lines for j in range(len(line))]
@@ -74,14 +83,17 @@ def test_scan_stores_every_sample_exactly_once(multi_plan, tmp_path):
     assert run_id in listing.stdout and "16/16" in listing.stdout
 
 
-def test_sigkill_then_resume_matches_an_uninterrupted_run(sim_plan, design_path, tmp_path):
-    db = tmp_path / "runs.db"
+def test_sigkill_then_resume_matches_an_uninterrupted_run(sim_plan, design_path, store_target,
+                                                          tmp_path):
+    """Killed mid-line (after two committed lines), resumed by another process."""
+    db = store_target
     proc = start_scan(sim_plan, sim_url(design_path, accel=4), db)
     wait_for(proc, db, 2)
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=10)
-    with sqlite3.connect(db) as con:
-        assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    if "://" not in db:
+        with sqlite3.connect(db) as con:
+            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     with RunStore(db, create=False) as store:
         (run,) = store.runs()
         assert run["status"] == "interrupted"
