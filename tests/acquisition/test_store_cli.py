@@ -183,6 +183,10 @@ def test_reprocess_rebuilds_every_tooth_and_flank(db, tmp_path, capsys):
     code, _, err = cli(capsys, "reprocess", run_id, "--db", str(path), "-o", str(tmp_path / "x"),
                        "--tooth", "5")
     assert code == 2 and "no committed (tooth, flank)" in err
+    code, _, err = cli(capsys, "report", run_id, "--db", str(path), "-o", str(tmp_path / "r"),
+                       "--tooth", "2")
+    assert code == 0, err
+    assert "tooth 2" in (tmp_path / "r" / "report.html").read_text()
 
 
 def test_live_jsonl_of_a_resumed_run_imports_as_the_stored_run(store_target, other_target,
