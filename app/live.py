@@ -53,8 +53,9 @@ def planned_lines(plan: dict[str, Any] | None) -> list[PlannedLine]:
 def reconstruct_documents(docs: Iterable[tuple[str, dict[str, Any]]],
                           flank: Flank | None = None, opts: Options | None = None,
                           validation: Iterable[int] = ()) -> Result:
-    """Offline path: replay a stored run's documents through the live consumer."""
-    live = LiveReconstruction(flank, opts, validation)
+    """Offline path: replay a stored run's documents through the live consumer (the final
+    model only: the updates after each line do not change it)."""
+    live = LiveReconstruction(flank, opts, validation, updates=False)
     for name, doc in docs:
         live(name, doc)
     if live.result is None:

@@ -55,14 +55,18 @@ class LiveModel:
     ``flank`` is the nominal flank (optional); ``validation`` line ids are kept out of the
     model and used for the error table; ``on_update(self)`` is called after each update.
     A plan may hold several teeth and flank sides: the model is built from the lines of
-    ``tooth`` and ``side`` (default: those of the first line scanned).
+    ``tooth`` and ``side`` (default: those of the first line scanned). ``updates=False``
+    skips the updates after each line and builds only the final model, which does not depend
+    on them (an offline replay, where nobody watches them).
     """
 
     def __init__(self, flank: Flank | None = None, opts: Options | None = None,
                  validation: Iterable[int] = (),
                  on_update: Callable[[LiveModel], None] | None = None,
-                 tooth: int | None = None, side: str | None = None) -> None:
+                 tooth: int | None = None, side: str | None = None,
+                 updates: bool = True) -> None:
         self.flank = flank
+        self.updates = updates
         self.tooth, self.side = tooth, side
         self.group: dict[int, tuple[int | None, str | None]] = {}
         self.opts = opts or Options()
@@ -113,7 +117,8 @@ class LiveModel:
         if line is None or attempt != line.attempt:
             return
         line.done = True
-        self._update()
+        if self.updates:
+            self._update()
 
     def finish(self, exit_status: str | None) -> None:
         """The run ended: build the final model (``result``) from the finished lines."""
