@@ -156,6 +156,16 @@ GOALS = [
      {"scenario": "severe", "σ": "1.0"}, "goal"),
     ("severe: band covers the true flank at 90-98 % (σ 0.3 µm)", "reconstruct_noise",
      {"scenario": "severe", "σ": "0.3"}, "band coverage %"),
+    ("reprocess 200 stored runs on Dask: 2 workers >= 1.7 x 1 worker", "plant",
+     {"measurement": "reprocess 200 runs, 2 workers"}, "goal"),
+    ("reprocess: per-run cost (17 x 31 run, 1 worker)", "plant",
+     {"measurement": "per-run cost"}, "wall"),
+    ("PostgreSQL store write rate, 1 writer (samples/s)", "plant",
+     {"measurement": "store write rate, PostgreSQL, 1 writer"}, "rate"),
+    ("PostgreSQL store write rate, 4 writers at once (samples/s)", "plant",
+     {"measurement": "store write rate, PostgreSQL, 4 writers"}, "rate"),
+    ("SQLite store write rate, 1 writer (samples/s), beside PostgreSQL's", "plant",
+     {"measurement": "store write rate, SQLite, 1 writer"}, "rate"),
 ]
 
 

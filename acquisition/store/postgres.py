@@ -116,7 +116,7 @@ class PostgresDatabase(Database):
                 raise BadInput(f"{self.name}: the run store is read-only for this user: a run "
                                f"cannot be recorded in it ({text})") from None
             if isinstance(exc, psycopg.OperationalError | psycopg.InterfaceError):
-                raise BadInput(f"{self.name}: cannot reach the run store ({text})") from None
+                raise BadInput(f"{self.name}: cannot connect to the run store ({text})") from None
             raise BadInput(f"{self.name}: not a usable toothscan run store ({text})") from None
 
     @contextmanager

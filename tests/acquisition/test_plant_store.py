@@ -147,7 +147,7 @@ def test_unreachable_server_and_wrong_password(pg_cluster, pg_url, sim_plan, des
     closed = f"postgresql://toothscan:x@127.0.0.1:{free_port()}/{dbname}?connect_timeout=3"
     wrong = pg_cluster.url(dbname, password="not-the-password")
     scan = ("scan", "--plan", str(sim_plan), "--instrument", sim_url(design_path, accel=0))
-    for url, message in ((closed, "cannot reach the run store"),
+    for url, message in ((closed, "cannot connect to the run store"),
                          (wrong, "password authentication failed")):
         for args in (("runs",), scan, ("db", "init")):
             code, _, err = cli(capsys, *args, "--db", url)
