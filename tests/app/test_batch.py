@@ -235,3 +235,26 @@ def test_an_unreachable_scheduler_is_one_line_and_writes_nothing(runs, tmp_path,
     assert code == 2 and "cannot reach the Dask scheduler" in err
     assert len(err.strip().splitlines()) == 1
     assert not out.exists() and _results(target) == []
+
+
+@pytest.mark.parametrize("module, args, message", [
+    ("distributed", ("reprocess", "--all", "--db", "{sqlite}", "-o", "{out}"),
+     "reprocess --all needs dask.distributed, which is not installed"),
+    ("psycopg", ("runs", "--db", "postgresql://u@127.0.0.1:1/x"),
+     "a PostgreSQL run store needs psycopg 3, which is not installed"),
+])
+def test_without_the_plant_extra_one_line_names_it(tmp_path, module, args, message):
+    """The core works without psycopg and Dask; what needs one says so (exit 2)."""
+    blocked = tmp_path / "blocked" / module
+    blocked.mkdir(parents=True)
+    (blocked / "__init__.py").write_text("raise ImportError('not installed here')\n")
+    db = tmp_path / "runs.db"
+    env = {**os.environ, "PYTHONPATH": f"{blocked.parent}{os.pathsep}{ROOT}"}
+    made = subprocess.run([sys.executable, "-m", "toothscan.cli", "db", "init", "--db",
+                           str(db)], env=env, capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr  # SQLite needs neither
+    argv = [a.format(sqlite=db, out=tmp_path) for a in args]
+    proc = subprocess.run([sys.executable, "-m", "toothscan.cli", *argv], env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
