@@ -7,7 +7,9 @@
    and to the store's results table) on a LocalCluster of 1 and of 2 single-threaded worker
    processes on 127.0.0.1. The workers are started and warmed (imports) before the clock
    starts; that start-up is shown on its own. Goal: speed-up with 2 workers >= 1.7. Per-run
-   cost: the batch wall time with 1 worker / N, and the median time a task took.
+   cost: the batch wall time with 1 worker / N, and the median time a task took. The
+   machine's 1-minute load average at the end of each batch is shown beside it: the cores
+   are shared, and other work on them lowers the speed-up.
 2. Store write rate: the store alone fed synthetic ``samples`` documents (256 per batch,
    1000 per line, one commit per line, 100 lines per writer) by 1 and by 4 writer processes
    at once, each its own run, into one store: PostgreSQL (same server) beside SQLite (WAL,
@@ -21,6 +23,7 @@ Run: ``.venv/bin/python benchmarks/bench_plant.py [N]``; writes benchmarks/out/p
 from __future__ import annotations
 
 import multiprocessing
+import os
 import re
 import statistics
 import sys
@@ -70,7 +73,8 @@ def reprocess(url: str, run_ids: list[str], workers: int, outdir: Path) -> dict[
     assert not summary.failed, summary.failed[:3]
     assert len(summary.done) == len(run_ids)
     tasks = [float(m.group(1)) for m in map(TASK_TIME.search, lines) if m]  # progress lines
-    return {"startup": started, "wall": summary.seconds, "task": statistics.median(tasks)}
+    return {"startup": started, "wall": summary.seconds, "task": statistics.median(tasks),
+            "load": os.getloadavg()[0]}
 
 
 def _warm() -> None:
@@ -162,10 +166,12 @@ def main(n_runs: int) -> None:
     rows = [
         [f"reprocess {n_runs} runs, 1 worker", f"{one['wall']:.1f} s",
          f"{n_runs / one['wall']:.2f} runs/s",
-         f"start-up {one['startup']:.1f} s; median task {one['task']:.2f} s", ""],
+         f"start-up {one['startup']:.1f} s; median task {one['task']:.2f} s; load "
+         f"{one['load']:.1f}", ""],
         [f"reprocess {n_runs} runs, 2 workers", f"{two['wall']:.1f} s",
          f"{n_runs / two['wall']:.2f} runs/s",
-         f"start-up {two['startup']:.1f} s; median task {two['task']:.2f} s",
+         f"start-up {two['startup']:.1f} s; median task {two['task']:.2f} s; load "
+         f"{two['load']:.1f}",
          f"speed-up {speedup:.2f}: >= 1.7 " + ("met" if speedup >= 1.7 else "missed")],
         ["per-run cost (1 worker, wall / runs)", f"{per_run:.2f} s", "", "", ""],
         [f"scan {n_runs} runs into the store (sim://, accel=0)", f"{scan_s:.1f} s", "", "", ""],
