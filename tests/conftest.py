@@ -62,15 +62,12 @@ def store_target(request, tmp_path) -> str:
 
 
 @pytest.fixture
-def other_target(request, tmp_path, store_target) -> str:
+def other_target(request, tmp_path, store_target) -> Iterator[str]:
     """A second new store of ``store_target``'s backend (for copies between two stores)."""
     if "://" not in store_target:
-        return str(tmp_path / "other.db")
-    return request.getfixturevalue("pg_cluster").url(_other_database(request))
-
-
-def _other_database(request) -> str:
+        yield str(tmp_path / "other.db")
+        return
     cluster = request.getfixturevalue("pg_cluster")
     name = cluster.create_database()
-    request.addfinalizer(lambda: cluster.drop_database(name))
-    return name
+    yield cluster.url(name)
+    cluster.drop_database(name)

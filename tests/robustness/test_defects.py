@@ -31,6 +31,7 @@ from tests.robustness.helpers import (
 from tests.robustness.hostile import FOREVER, HostileInstrument, frame
 from toothscan.drivers import serial_codec as sc
 from toothscan.drivers.instrument import InstrumentTimeout, ProtocolError
+from toothscan.geometry.errors import BadInput
 from toothscan.instruments import open_instrument
 
 
@@ -149,18 +150,24 @@ def _forge(target: str, sql: str, args: tuple = ()) -> None:
     """One statement (``?`` placeholders) on a store of either backend."""
     from toothscan.acquisition.store import RunStore
 
-    with RunStore(target, create=False) as store, store.db.transaction() as conn:
+    with RunStore(target, create=False) as store, store.db.transaction() as conn, \
+            store.db.errors():
         conn.execute(sql, args)
 
 
 @pytest.mark.parametrize("damage", ["orphan", "part", "created", "status", "plan"])
 def test_item02_a_damaged_run_is_listed_with_its_reason_and_stops_nothing(good_target, template,
                                                                           tmp_path, damage):
-    """On both backends (PostgreSQL's typed columns refuse a text ``created``)."""
+    """On both backends (PostgreSQL's typed column refuses a text ``created``: that damage
+    cannot be made there, and the refused edit leaves every run listed)."""
     run_id, other = list(template.runs)
     target = good_target
     if damage == "created" and "://" in target:
-        pytest.skip("a PostgreSQL REAL column cannot hold the text 'yesterday'")
+        with pytest.raises(BadInput, match="invalid input syntax for type double"):
+            _forge(target, "UPDATE runs SET created=? WHERE run_id=?", ("yesterday", other))
+        code, out, err = cli("runs", "--db", target)
+        assert code == 0 and run_id in out and other in out and "damaged" not in out, err
+        return
     if damage == "orphan":  # what a start that failed half-way left behind
         _forge(target, "INSERT INTO runs (run_id, created, plan, design_hash, probe_radius,"
                " operator, part, status) VALUES ('20200101T000000-0bad', 1.6e9, NULL, '', 1.0,"
