@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -30,11 +31,14 @@ def spiral() -> Design:
 @pytest.fixture(scope="session")
 def pg_cluster():
     """A PostgreSQL server for the session (tests/pgcluster.py); skipped, with the reason,
-    only where no server can be started (no binaries, no psycopg)."""
+    only where no server can be started (no binaries, no psycopg), and failed instead with
+    TOOTHSCAN_REQUIRE_PG=1 (``make test``, so CI never skips them silently)."""
     from tests import pgcluster
 
     reason = pgcluster.why_not()
     if reason is not None:
+        if os.environ.get("TOOTHSCAN_REQUIRE_PG") == "1":
+            pytest.fail(f"TOOTHSCAN_REQUIRE_PG=1 but {reason}")
         pytest.skip(reason)
     cluster = pgcluster.start_cluster()
     yield cluster
@@ -55,3 +59,15 @@ def store_target(request, tmp_path) -> str:
     if request.param == "sqlite":
         return str(tmp_path / "runs.db")
     return request.getfixturevalue("pg_url")
+
+
+@pytest.fixture
+def other_target(request, tmp_path, store_target) -> Iterator[str]:
+    """A second new store of ``store_target``'s backend (for copies between two stores)."""
+    if "://" not in store_target:
+        yield str(tmp_path / "other.db")
+        return
+    cluster = request.getfixturevalue("pg_cluster")
+    name = cluster.create_database()
+    yield cluster.url(name)
+    cluster.drop_database(name)
