@@ -89,7 +89,8 @@ def _version_1_store(path) -> str:
                           progress=False).run_id
     with closing(sqlite3.connect(path)) as con:
         con.executescript("DROP TABLE results; DROP TABLE toothscan_schema; "
-                          "PRAGMA user_version=1;")
+                          "ALTER TABLE runs DROP COLUMN member; "
+                          "ALTER TABLE lines DROP COLUMN role; PRAGMA user_version=1;")
     return run_id
 
 
