@@ -85,11 +85,10 @@ class BatchSummary:
 @lru_cache(maxsize=8)
 def reconstruction_version(fingerprint: str = "") -> str:
     """A stable identifier of the reconstruction: a hash of the code a result depends on
-    (:data:`_CODE`), the versions of numpy, scipy and trimesh, and the options'
+    (:data:`_CODE`), the versions of numpy and scipy, and the options'
     ``fingerprint``. The same code and options give the same version on every host."""
     import numpy
     import scipy
-    import trimesh
 
     import toothscan
 
@@ -105,8 +104,8 @@ def reconstruction_version(fingerprint: str = "") -> str:
         for file in files:
             digest.update(f"{name}/{file.relative_to(path) if path.is_dir() else ''}\0".encode())
             digest.update(file.read_bytes())
-    digest.update(f"numpy {numpy.__version__} scipy {scipy.__version__} trimesh "
-                  f"{trimesh.__version__}\0{fingerprint}".encode())
+    digest.update(f"numpy {numpy.__version__} scipy {scipy.__version__}\0{fingerprint}"
+                  .encode())
     return f"r-{digest.hexdigest()[:16]}"
 
 
