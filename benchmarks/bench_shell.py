@@ -47,15 +47,13 @@ def prepare(work: Path) -> tuple[str, Path]:
 
     with RunStore(db, create=False) as store:
         run_id = store.runs()[0]["run_id"]
-        plan = store.run(run_id)["plan"]
-    validation = {str(line["id"]) for line in plan["lines"] if line["role"] == "validation"}
     full, csv = work / "all.csv", work / "points.csv"
     subprocess.run(TOOTHSCAN + ["export", run_id, "--db", str(db), "--format", "csv", "-o",
                                 str(full)], check=True, stdout=subprocess.DEVNULL)
-    rows = full.read_text().splitlines()
-    csv.write_text("\n".join([rows[0]] + [r for r in rows[1:] if r.split(",")[0] not in
-                                           validation]) + "\n")
-    assert len(csv.read_text().splitlines()) == 1 + 17 * 31
+    rows = full.read_text().splitlines()  # '# key,value' lines, the header, then the rows
+    kept = [r for r in rows if not r.endswith(",validation")]
+    csv.write_text("\n".join(kept) + "\n")
+    assert sum(not r.startswith("#") for r in kept) == 1 + 17 * 31
     return run_id, csv
 
 

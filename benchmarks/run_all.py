@@ -177,6 +177,18 @@ def goals_table() -> list[str]:
     return rows
 
 
+def earlier_status(results: Path, status: list[str]) -> list[str]:
+    """The status rows of ``results`` (a RESULTS.md written before) with those of the
+    benchmarks run now put in their place: a partial run keeps the rest of the table."""
+    rows = {}
+    if results.exists():
+        tables = read_tables(results)
+        if tables and tables[0][0][0] == "benchmark":
+            rows = {r[0]: f"| {' | '.join(r)} |" for r in tables[0][1]}
+    rows.update({row.split("|")[1].strip(): row for row in status})
+    return [rows[name] for name in sorted(rows)]
+
+
 def main(names: list[str]) -> int:
     scripts = sorted(HERE.glob("bench_*.py"))
     if names:
@@ -192,6 +204,7 @@ def main(names: list[str]) -> int:
         except subprocess.TimeoutExpired:
             ok = f"timed out after {TIMEOUT_S} s"
         status.append(f"| {script.name} | {ok} | {time.perf_counter() - start:.0f} s |")
+    status = earlier_status(HERE / "RESULTS.md", status) if names else status
     parts = ["# Benchmark results", "", "Written by `make bench` (benchmarks/run_all.py).", "",
              *describe_machine(), "", "| benchmark | status | wall time |", "|---|---|---|",
              *status, "", "## Goals", "", *goals_table(), ""]
