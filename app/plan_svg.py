@@ -70,21 +70,14 @@ def _polyline(frame: Frame, x: np.ndarray, y: np.ndarray, colour: str, width: fl
 def _contact_lines(design: Design, side: str, frame: Frame) -> str:
     """Level sets of the contact angle psi every 1/16 pitch, grey, on the (face, profile)
     square."""
-    from toothscan.geometry.flank import nominal_flank
-    from toothscan.geometry.planning import ContactAngleField
+    from toothscan.geometry.planning import contact_levels
     from toothscan.raster import contour_segments
 
-    field = ContactAngleField(nominal_flank(design, "gear", side), design)
-    grid = np.linspace(-1.0, 1.0, 41)
-    face, profile = np.meshgrid(grid, grid, indexing="xy")  # rows: profile, columns: face
-    psi = field(face.ravel(), profile.ravel()).reshape(face.shape)
-    step = field.flank.pitch / 16
-    first = np.floor((psi.min() - field.reference) / step)
-    last = np.ceil((psi.max() - field.reference) / step)
+    field = contact_levels(design, side)
     parts = []
-    for level in field.reference + step * np.arange(first, last):
-        seg = contour_segments(psi, float(level))
-        seg = np.interp(seg, np.arange(grid.size), grid)  # (column, row) -> (face, profile)
+    for level in field.levels:
+        seg = contour_segments(field.psi, float(level))  # (column, row) -> (face, profile)
+        seg = np.interp(seg, np.arange(field.grid.size), field.grid)
         parts.append(segments_path(seg, frame, 'stroke="#bfbfbf" stroke-width="0.5"'))
     return "".join(parts)
 

@@ -8,14 +8,12 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from toothscan.geometry.blank import AxialMap, axial_coordinates  # noqa: E402
 from toothscan.geometry.design import Design  # noqa: E402
 from toothscan.geometry.files import atomic_path  # noqa: E402
-from toothscan.geometry.flank import nominal_flank  # noqa: E402
 from toothscan.geometry.plan import ScanPlan  # noqa: E402
-from toothscan.geometry.planning import ContactAngleField  # noqa: E402
+from toothscan.geometry.planning import contact_levels  # noqa: E402
 
 
 def plot_plan(plan: ScanPlan, design: Design, path: str | Path) -> None:
@@ -42,15 +40,9 @@ def plot_plan(plan: ScanPlan, design: Design, path: str | Path) -> None:
             bx.plot(line.face, line.profile, "-", color=colour, lw=0.8)
             bx.plot(line.face, line.profile, ".", color=colour, ms=3)
     if plan.kind == "contact-lines" and plan.member == "gear":
-        side = sides[0]
-        field = ContactAngleField(nominal_flank(design, "gear", side), design)
-        g = np.linspace(-1, 1, 41)
-        ff, pp = np.meshgrid(g, g, indexing="ij")
-        psi = field(ff, pp)
-        step = field.flank.pitch / 16
-        levels = field.reference + step * np.arange(np.floor((psi.min() - field.reference) / step),
-                                                    np.ceil((psi.max() - field.reference) / step))
-        bx.contour(ff, pp, psi, levels=levels, colors="0.75", linewidths=0.5)
+        field = contact_levels(design, sides[0])
+        bx.contour(field.grid, field.grid, field.psi, levels=field.levels, colors="0.75",
+                   linewidths=0.5)
     bx.add_patch(plt.Rectangle((-1, -1), 2, 2, fill=False, color="0.3", lw=1.2))
     ax.set_xlabel("R, distance from the axis (mm)")
     ax.set_ylabel("L, along the axis (mm)")

@@ -125,30 +125,37 @@ def engine_only(plan, replay: Replay, db: Path) -> Clock:
     return clock
 
 
+def write_synthetic_run(store: RunStore, run_id: str, lines: int, per_line: int,
+                        batch: int) -> int:
+    """A run without plan of ``lines`` x ``per_line`` random samples into ``store``, sent in
+    batches of ``batch`` with a commit per line as a scan makes them; returns the samples."""
+    xyz = np.random.default_rng(0).normal(size=(per_line, 3))
+    store("start", {"run_id": run_id, "time": 0.0, "plan": None, "design_hash": "",
+                    "instrument": {}, "operator": "", "part": {}, "probe_radius": 1.0})
+    store.declare_lines(run_id, [StoredLine(line, 0, "convex", per_line)
+                                 for line in range(lines)])
+    seq = 0
+    for line in range(lines):
+        key = {"run_id": run_id, "line_id": line, "attempt": 1}
+        store("line_start", {**key, "tooth": 0, "flank": "convex", "n_targets": per_line,
+                             "time": 0.0})
+        for k in range(0, per_line, batch):
+            n = min(batch, per_line - k)
+            store("samples", {**key, "seq": np.arange(seq, seq + n, dtype=np.int64),
+                              "index": np.arange(k, k + n, dtype=np.int32),
+                              "xyz": xyz[k:k + n]})
+            seq += n
+        store("line_end", {**key, "n_samples": per_line, "time": 0.0})
+    store("stop", {"run_id": run_id, "exit_status": "success", "reason": "", "time": 0.0,
+                   "n_lines": lines, "n_samples": seq})
+    return seq
+
+
 def store_rate(db: Path, lines: int = 200, per_line: int = 1000, batch: int = 256) -> float:
     """Samples per second the store writes, commits per line included."""
-    rng = np.random.default_rng(0)
-    xyz = rng.normal(size=(per_line, 3))
     with RunStore(db) as store:
         t0 = time.perf_counter()
-        store("start", {"run_id": "bench", "time": 0.0, "plan": None, "design_hash": "",
-                        "instrument": {}, "operator": "", "part": {}, "probe_radius": 1.0})
-        store.declare_lines("bench", [StoredLine(line, 0, "convex", per_line)
-                                      for line in range(lines)])  # a run without plan
-        seq = 0
-        for line in range(lines):
-            key = {"run_id": "bench", "line_id": line, "attempt": 1}
-            store("line_start", {**key, "tooth": 0, "flank": "convex", "n_targets": per_line,
-                                 "time": 0.0})
-            for k in range(0, per_line, batch):
-                n = min(batch, per_line - k)
-                store("samples", {**key, "seq": np.arange(seq, seq + n, dtype=np.int64),
-                                  "index": np.arange(k, k + n, dtype=np.int32),
-                                  "xyz": xyz[k:k + n]})
-                seq += n
-            store("line_end", {**key, "n_samples": per_line, "time": 0.0})
-        store("stop", {"run_id": "bench", "exit_status": "success", "reason": "", "time": 0.0,
-                       "n_lines": lines, "n_samples": seq})
+        seq = write_synthetic_run(store, "bench", lines, per_line, batch)
         elapsed = time.perf_counter() - t0
     return seq / elapsed
 

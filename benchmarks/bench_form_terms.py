@@ -23,36 +23,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
 from _table import write_table  # noqa: E402
+from bench_reconstruct_accuracy import BUILD, DESIGN, RADIUS, SIDE, scan_lines  # noqa: E402
 
 from toothscan.geometry.design import load_design  # noqa: E402
 from toothscan.geometry.flank import nominal_flank  # noqa: E402
 from toothscan.geometry.planning import contact_line_plan  # noqa: E402
 from toothscan.reconstruct.pipeline import Options, reconstruct  # noqa: E402
-from toothscan.reconstruct.scan import Scan  # noqa: E402
 from toothscan.simulator.instrument import SimInstrument, Timing  # noqa: E402
 
-DESIGN = ROOT / "examples" / "hypoid-6x37.toml"
-SIDE = "convex"
-RADIUS = 1.0
-BUILD = list(range(0, 33, 2))
-VALIDATION = [9, 13, 19, 23]
 FORM = [("pressure", "pressure_angle"), ("spiral", "spiral_angle"),
         ("profile_crowning", "profile_crowning"),
         ("lengthwise_crowning", "lengthwise_crowning"), ("twist", "twist")]
-def scan_lines(sim: SimInstrument, lines: list) -> Scan:
-    """Scan plan lines on the simulator into a Scan (probe centres, nominal normals)."""
-    cen, ids, idx, nrm = [], [], [], []
-    for ln in lines:
-        samples = list(sim.scan_samples(ln.id, ln.probe_centres, ln.normals))
-        j = np.array([s[1] for s in samples])
-        cen.append(np.array([s[2] for s in samples]))
-        ids.append(np.full(len(j), ln.id))
-        idx.append(j)
-        nrm.append(ln.normals[j])
-    return Scan.from_arrays(np.concatenate(cen), np.concatenate(ids), np.concatenate(idx),
-                            np.concatenate(nrm), source="simulator", min_lines=1)
-
-
 SCENARIOS = ("new", "mild", "severe", "pitted")
 SEEDS = range(1, 9)
 

@@ -31,16 +31,15 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from _table import write_table  # noqa: E402
+from bench_acquisition import write_synthetic_run  # noqa: E402
 
 from tests import pgcluster  # noqa: E402
-from toothscan.acquisition.store import RunStore, StoredLine  # noqa: E402
+from toothscan.acquisition.store import RunStore  # noqa: E402
 from toothscan.batch import BatchOptions, dask_client, run_batch  # noqa: E402
 from toothscan.geometry.design import load_design  # noqa: E402
 from toothscan.geometry.planning import contact_line_plan  # noqa: E402
@@ -88,28 +87,9 @@ def _warm() -> None:
 
 def _write_run(target: str, run_id: str) -> tuple[float, float, int]:
     """One writer: a run of synthetic samples; (start, end) in s since 1970, samples."""
-    rng = np.random.default_rng(0)
-    xyz = rng.normal(size=(PER_LINE, 3))
     with RunStore(target) as store:
         t0 = time.time()
-        store("start", {"run_id": run_id, "time": 0.0, "plan": None, "design_hash": "",
-                        "instrument": {}, "operator": "", "part": {}, "probe_radius": 1.0})
-        store.declare_lines(run_id, [StoredLine(line, 0, "convex", PER_LINE)
-                                     for line in range(LINES)])
-        seq = 0
-        for line in range(LINES):
-            key = {"run_id": run_id, "line_id": line, "attempt": 1}
-            store("line_start", {**key, "tooth": 0, "flank": "convex", "n_targets": PER_LINE,
-                                 "time": 0.0})
-            for k in range(0, PER_LINE, BATCH):
-                n = min(BATCH, PER_LINE - k)
-                store("samples", {**key, "seq": np.arange(seq, seq + n, dtype=np.int64),
-                                  "index": np.arange(k, k + n, dtype=np.int32),
-                                  "xyz": xyz[k:k + n]})
-                seq += n
-            store("line_end", {**key, "n_samples": PER_LINE, "time": 0.0})
-        store("stop", {"run_id": run_id, "exit_status": "success", "reason": "", "time": 0.0,
-                       "n_lines": LINES, "n_samples": seq})
+        seq = write_synthetic_run(store, run_id, LINES, PER_LINE, BATCH)
     return t0, time.time(), seq
 
 

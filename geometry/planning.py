@@ -10,6 +10,7 @@ its level set. Lines are ordered toe to heel.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 from scipy.interpolate import make_interp_spline
@@ -66,6 +67,27 @@ class ContactAngleField:
     def __call__(self, face: np.ndarray, profile: np.ndarray) -> np.ndarray:
         p, n = self.flank.evaluate(face, profile)
         return contact_angle(p, n, self.pair, reference=self.reference)
+
+
+class ContactLevels(NamedTuple):
+    """The contact angle psi (rad) of a gear flank on a square grid of (face, profile) in
+    [-1, 1]: ``psi[i, j]`` at (grid[j], grid[i]), and the levels every 1/16 pitch."""
+
+    grid: np.ndarray
+    psi: np.ndarray
+    levels: np.ndarray
+
+
+def contact_levels(design: Design, side: str, n: int = 41) -> ContactLevels:
+    """psi over the flank and the contact lines every 1/16 pitch (the plan pictures)."""
+    field = ContactAngleField(nominal_flank(design, "gear", side), design)
+    grid = np.linspace(-1.0, 1.0, n)
+    face, profile = np.meshgrid(grid, grid, indexing="xy")
+    psi = field(face.ravel(), profile.ravel()).reshape(face.shape)
+    step = field.flank.pitch / 16
+    first = np.floor((psi.min() - field.reference) / step)
+    last = np.ceil((psi.max() - field.reference) / step)
+    return ContactLevels(grid, psi, field.reference + step * np.arange(first, last))
 
 
 def _solve_coordinate(psi: Callable[[np.ndarray, np.ndarray], np.ndarray],

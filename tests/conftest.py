@@ -26,6 +26,22 @@ def spiral() -> Design:
     return load_design(EXAMPLES / "spiral-bevel-38x51.toml")
 
 
+@pytest.fixture(scope="session")
+def design_path() -> Path:
+    """The example design, the default design of sim://."""
+    return EXAMPLES / "hypoid-6x37.toml"
+
+
+@pytest.fixture(scope="session")
+def sim_plan(design_path, tmp_path_factory) -> Path:
+    """A contact-line plan of the convex gear flank: 6 lines of 12 points."""
+    from toothscan.geometry.planning import contact_line_plan
+
+    path = tmp_path_factory.mktemp("plan") / "plan.json"
+    contact_line_plan(load_design(design_path), "convex", lines=6, points=12).save(path)
+    return path
+
+
 # ---- run stores: SQLite and a throwaway PostgreSQL server --------------------------------
 
 @pytest.fixture(scope="session")

@@ -6,25 +6,6 @@ from pathlib import Path
 
 import pytest
 
-from tests.acquisition.helpers import ROOT
-
-
-@pytest.fixture(scope="session")
-def design_path() -> Path:
-    """The example design, the default design of sim://."""
-    return ROOT / "examples" / "hypoid-6x37.toml"
-
-
-@pytest.fixture(scope="session")
-def sim_plan(design_path, tmp_path_factory) -> Path:
-    """A contact-line plan of the convex gear flank: 6 lines of 12 points."""
-    from toothscan.geometry.design import load_design
-    from toothscan.geometry.planning import contact_line_plan
-
-    path = tmp_path_factory.mktemp("plan") / "plan.json"
-    contact_line_plan(load_design(design_path), "convex", lines=6, points=12).save(path)
-    return path
-
 
 @pytest.fixture(scope="session")
 def multi_plan(design_path, tmp_path_factory) -> Path:

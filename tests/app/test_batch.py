@@ -70,22 +70,6 @@ def _results(target: str) -> list[tuple[str, str]]:
             " ORDER BY r.run_id")]
 
 
-@pytest.fixture(scope="module")
-def design_path() -> Path:
-    return ROOT / "examples" / "hypoid-6x37.toml"
-
-
-@pytest.fixture(scope="module")
-def sim_plan(design_path, tmp_path_factory) -> Path:
-    """A contact-line plan of the convex gear flank: 6 lines of 12 points."""
-    from toothscan.geometry.design import load_design
-    from toothscan.geometry.planning import contact_line_plan
-
-    path = tmp_path_factory.mktemp("plan") / "plan.json"
-    contact_line_plan(load_design(design_path), "convex", lines=6, points=12).save(path)
-    return path
-
-
 @pytest.fixture
 def runs(store_target, sim_plan, design_path) -> tuple[str, list[str]]:
     return store_target, stored_runs(store_target, sim_plan, design_path, range(1, 4))

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.reconstruct.helpers import simulated_scan
 from tests.reconstruct.test_pipeline import _scans
 from toothscan.geometry.flank import nominal_flank
 from toothscan.geometry.planning import contact_line_plan
 from toothscan.reconstruct.deviations import FORM_TERMS, form_basis, split_form, unworn_form
 from toothscan.reconstruct.pipeline import build_surface
-from toothscan.reconstruct.scan import Scan
 from toothscan.reconstruct.synthetic import Patch, SyntheticFlank
 from toothscan.simulator.instrument import SimInstrument, Timing
 
@@ -56,16 +56,7 @@ def test_simulated_form_terms(hypoid, scenario, bound):
     sim = SimInstrument(hypoid, scenario, seed=1, noise_um=0.3, probe_radius=1.0,
                         timing=Timing(accel=None))
     sim.home()
-    cen, ids, idx, nrm = [], [], [], []
-    for line in plan.lines:
-        samples = list(sim.scan_samples(line.id, line.probe_centres, line.normals))
-        j = np.array([s[1] for s in samples])
-        cen.append(np.array([s[2] for s in samples]))
-        ids.append(np.full(len(j), line.id))
-        idx.append(j)
-        nrm.append(line.normals[j])
-    scan = Scan.from_arrays(np.concatenate(cen), np.concatenate(ids), np.concatenate(idx),
-                            np.concatenate(nrm), source="simulator")
+    scan = simulated_scan(sim, plan.lines)
     res = build_surface(scan, 1.0, nominal_flank(hypoid, "gear", "convex"))
     true = sim.truth.flanks["convex"].deviation.form
     names = {"pressure_angle": "pressure", "spiral_angle": "spiral", "twist": "twist",

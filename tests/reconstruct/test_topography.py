@@ -8,12 +8,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests.reconstruct.helpers import simulated_scan
 from tests.reconstruct.test_pipeline import _scans
 from toothscan.geometry.errors import BadInput
 from toothscan.geometry.flank import nominal_flank
 from toothscan.geometry.planning import contact_line_plan
 from toothscan.reconstruct.pipeline import build_surface
-from toothscan.reconstruct.scan import Scan
 from toothscan.reconstruct.topography import (
     FlankAxes,
     GridSpec,
@@ -94,19 +94,6 @@ def test_outside_points_are_not_located(worn_result_for_locate):
     assert np.all(tri == -1) and np.isnan(bary).all()
 
 
-def _scan(sim: SimInstrument, plan) -> Scan:
-    cen, ids, idx, nrm = [], [], [], []
-    for line in plan.lines:
-        samples = list(sim.scan_samples(line.id, line.probe_centres, line.normals))
-        j = np.array([s[1] for s in samples])
-        cen.append(np.array([s[2] for s in samples]))
-        ids.append(np.full(len(j), line.id))
-        idx.append(j)
-        nrm.append(line.normals[j])
-    return Scan.from_arrays(np.concatenate(cen), np.concatenate(ids), np.concatenate(idx),
-                            np.concatenate(nrm), source="simulator")
-
-
 def test_two_runs_of_one_part_agree_within_the_noise(hypoid):
     """The severely worn convex flank scanned twice (new noise on each scan), and once with
     another plan (21 lines instead of 17): the same grid points, and values within three
@@ -117,7 +104,7 @@ def test_two_runs_of_one_part_agree_within_the_noise(hypoid):
     sim.home()
     p17 = contact_line_plan(hypoid, "convex", lines=17, points=31)
     p21 = contact_line_plan(hypoid, "convex", lines=21, points=31)
-    grids = [topography(build_surface(_scan(sim, plan), 1.0, flank), flank)
+    grids = [topography(build_surface(simulated_scan(sim, plan.lines), 1.0, flank), flank)
              for plan in (p17, p17, p21)]
     first, again, other = grids
     assert np.array_equal(first.face_mm, other.face_mm)
@@ -127,5 +114,5 @@ def test_two_runs_of_one_part_agree_within_the_noise(hypoid):
         both = first.measured & grid.measured
         assert both.sum() >= 40
         assert np.abs(first.values_um - grid.values_um)[both].max() <= bound
-    axes = reference_axes(build_surface(_scan(sim, p17), 1.0, flank), flank)
+    axes = reference_axes(build_surface(simulated_scan(sim, p17.lines), 1.0, flank), flank)
     assert first.face_mm == pytest.approx(axes.face(first.face))

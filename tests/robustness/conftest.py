@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.robustness.helpers import ROOT, cli, store_runs
+from tests.robustness.helpers import cli, store_runs
 
 
 @dataclass(frozen=True)
@@ -19,11 +19,6 @@ class Good:
 
     path: Path
     runs: dict[str, int]
-
-
-@pytest.fixture(scope="session")
-def design_path() -> Path:
-    return ROOT / "examples" / "hypoid-6x37.toml"
 
 
 @pytest.fixture(scope="session")
